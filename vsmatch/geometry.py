@@ -9,8 +9,26 @@ single pairs (pose recovery, errors).
 """
 from __future__ import annotations
 
-import torch
-from torch import Tensor
+import importlib
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from vsmatch.errors import DegenerateGeometryError
+
+if TYPE_CHECKING:
+    from torch import Tensor
+
+
+class _LazyTorch:
+    """``torch``, imported on first use: ``import vsmatch`` (and the ONNX backend, which
+    uses the numpy functions below) must work without importing torch."""
+
+    def __getattr__(self, name: str):
+        return getattr(importlib.import_module("torch"), name)
+
+
+torch = _LazyTorch()
 
 # ----------------------------------------------------------------------------- torch, batched
 
@@ -58,3 +76,157 @@ def symmetric_epipolar_distance(x1: Tensor, x2: Tensor, E: Tensor) -> Tensor:
         1.0 / (Ex1[..., 0] ** 2 + Ex1[..., 1] ** 2 + 1e-15)
         + 1.0 / (Etx2[..., 0] ** 2 + Etx2[..., 1] ** 2 + 1e-15)
     )
+
+
+# ----------------------------------------------------------------------------- numpy, one pair
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(3,) -> (3, 3) cross-product matrix: skew(a) @ b == np.cross(a, b)."""
+    x, y, z = np.asarray(v, dtype=np.float64).reshape(3)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def essential_from_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """E = [t̂]× R with t̂ = t / |t| (so |E|_F = √2): (3, 3), (3,) -> (3, 3) float64."""
+    t = np.asarray(t, dtype=np.float64).reshape(3)
+    n = np.linalg.norm(t)
+    if not n > 0:
+        raise DegenerateGeometryError("translation is zero: the essential matrix is undefined")
+    return skew(t / n) @ np.asarray(R, dtype=np.float64).reshape(3, 3)
+
+
+def epipolar_distance(x1n: np.ndarray, x2n: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """Squared symmetric epipolar distance, the numpy twin of ``symmetric_epipolar_distance``.
+
+    x1n, x2n: (N, 2) normalised; E: (3, 3) or (9,)  ->  (N,) float64 (normalised units²).
+    """
+    E = np.asarray(E, dtype=np.float64).reshape(3, 3)
+    h1 = np.concatenate([np.asarray(x1n, np.float64), np.ones((len(x1n), 1))], axis=1)
+    h2 = np.concatenate([np.asarray(x2n, np.float64), np.ones((len(x2n), 1))], axis=1)
+    Ex1 = h1 @ E.T
+    Etx2 = h2 @ E
+    x2Ex1 = (h2 * Ex1).sum(1)
+    return x2Ex1**2 * (1.0 / (Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + 1e-15)
+                       + 1.0 / (Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2 + 1e-15))
+
+
+def sampson_distance(x1n: np.ndarray, x2n: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """Squared Sampson distance (N,) of normalised correspondences under E (3, 3)."""
+    E = np.asarray(E, dtype=np.float64).reshape(3, 3)
+    h1 = np.concatenate([np.asarray(x1n, np.float64), np.ones((len(x1n), 1))], axis=1)
+    h2 = np.concatenate([np.asarray(x2n, np.float64), np.ones((len(x2n), 1))], axis=1)
+    Ex1 = h1 @ E.T
+    Etx2 = h2 @ E
+    num = (h2 * Ex1).sum(1) ** 2
+    return num / (Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2 + 1e-15)
+
+
+def pose_candidates(E: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The four (R, t) of E = [t]× R (as cv2.decomposeEssentialMat): R1,t / R1,-t / R2,t / R2,-t.
+
+    E need not be exactly essential (the network's E has no rank-2 projection): only its
+    singular vectors are used. t is unit length.
+    """
+    E = np.asarray(E, dtype=np.float64).reshape(3, 3)
+    U, _, Vt = np.linalg.svd(E)
+    if np.linalg.det(U) < 0:
+        U = -U
+    if np.linalg.det(Vt) < 0:
+        Vt = -Vt
+    W = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    R1 = U @ W @ Vt
+    R2 = U @ W.T @ Vt
+    t = U[:, 2] / np.linalg.norm(U[:, 2])
+    return [(R1, t), (R1, -t), (R2, t), (R2, -t)]
+
+
+def _depths(R: np.ndarray, t: np.ndarray, h1: np.ndarray, h2: np.ndarray):
+    """Least-squares depths (z1, z2) of each correspondence under x2 ~ R x1 + t."""
+    Rx1 = h1 @ R.T  # (N, 3)
+    a = np.cross(h2, Rx1)  # z1 * (x2 × R x1) = -(x2 × t)
+    b = np.cross(h2, t[None, :])
+    den = (a * a).sum(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z1 = -(a * b).sum(1) / den
+    z1 = np.where(den > 1e-30, z1, np.nan)  # parallel rays: depth undefined
+    z2 = z1 * Rx1[:, 2] + t[2]
+    return z1, z2
+
+
+def recover_pose(
+    E: np.ndarray, x1n: np.ndarray, x2n: np.ndarray, mask: np.ndarray | None = None,
+    max_depth: float = 50.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Like cv2.recoverPose: the candidate of E with the most points in front of both cameras.
+
+    x1n, x2n: (N, 2) normalised; mask: optional (N,) bool, only these points vote.
+    A point passes when both depths are in (0, max_depth) (OpenCV's distanceThresh = 50,
+    in units of the unit baseline: farther points decide nothing about the sign of t).
+    Returns R (3, 3), t (3,) unit, passing (N,) bool (subset of mask), count.
+    """
+    x1n = np.asarray(x1n, dtype=np.float64).reshape(-1, 2)
+    x2n = np.asarray(x2n, dtype=np.float64).reshape(-1, 2)
+    n = len(x1n)
+    m = np.ones(n, bool) if mask is None else np.asarray(mask).reshape(-1).astype(bool)
+    h1 = np.concatenate([x1n, np.ones((n, 1))], axis=1)
+    h2 = np.concatenate([x2n, np.ones((n, 1))], axis=1)
+    best = None
+    for R, t in pose_candidates(E):
+        z1, z2 = _depths(R, t, h1, h2)
+        with np.errstate(invalid="ignore"):
+            ok = m & (z1 > 0) & (z2 > 0) & (z1 < max_depth) & (z2 < max_depth)
+        c = int(ok.sum())
+        if best is None or c > best[3]:
+            best = (R, t, ok, c)
+    assert best is not None
+    return best
+
+
+def pose_from_essential(
+    E: np.ndarray, x1n: np.ndarray, x2n: np.ndarray, mask: np.ndarray | None = None,
+    max_depth: float = 50.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(R, t) from E with the cheirality check over all four candidates.
+
+    x1n, x2n: (N, 2) normalised; mask: optional (N,) bool of the points allowed to vote.
+    Returns R (3, 3), t (3,) with |t| = 1 and x2 = R x1 + t, and the (N,) bool mask of the
+    points that pass cheirality (see ``recover_pose``). Raises DegenerateGeometryError when
+    no point passes.
+    """
+    R, t, ok, count = recover_pose(E, x1n, x2n, mask, max_depth)
+    if count == 0:
+        raise DegenerateGeometryError("no pose candidate puts any point in front of both cameras")
+    return R, t, ok
+
+
+def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
+    """Angle of R_estᵀ R_gt in degrees, in [0, 180].
+
+    Computed as 2·asin(|R_est − R_gt|_F / √8), which equals acos((tr − 1)/2) but keeps
+    full precision for small angles.
+    """
+    d = np.linalg.norm(np.asarray(R_est, np.float64) - np.asarray(R_gt, np.float64))
+    return float(np.degrees(2.0 * np.arcsin(np.clip(d / np.sqrt(8.0), 0.0, 1.0))))
+
+
+def translation_error_deg(t_est: np.ndarray, t_gt: np.ndarray) -> float:
+    """Sign-agnostic angle between translation directions in degrees, in [0, 90].
+
+    min(a, 180 − a) with a the angle between t_est and t_gt (E fixes t only up to sign).
+    NaN when either vector is zero (the direction is undefined).
+    """
+    a = np.asarray(t_est, np.float64).reshape(3)
+    b = np.asarray(t_gt, np.float64).reshape(3)
+    if not (np.linalg.norm(a) > 0 and np.linalg.norm(b) > 0):
+        return float("nan")
+    ang = float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), float(a @ b))))
+    return min(ang, 180.0 - ang)
+
+
+def pose_error_deg(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray) -> float:
+    """max(rotation error, translation-direction error) in degrees (the AUC/mAP error);
+    NaN when the translation error is undefined."""
+    er = rotation_error_deg(R_est, R_gt)
+    et = translation_error_deg(t_est, t_gt)
+    return float("nan") if np.isnan(et) else max(er, et)

@@ -1,0 +1,350 @@
+"""Front end: image loading, SIFT, 1-NN matching, the network's image input, a feature cache.
+
+Image policy (applies to keypoints and to the visual input alike, so both always agree):
+
+* images are read with ``cv2.imread``, which applies the EXIF orientation tag, i.e. the
+  image is used the way a viewer shows it. Intrinsics must refer to that orientation;
+* grey images are replicated to three channels, an alpha channel is dropped;
+* 16-bit and float images are scaled linearly to 0–255 by their maximum value (so a 12-bit
+  sensor image stored in 16 bits is not left dark), then rounded to uint8.
+
+SIFT runs on the grey conversion of the RGB uint8 image, exactly like the official dump
+scripts (``cv2.SIFT_create(nfeatures=2000, contrastThreshold=1e-5)``).
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vsmatch.errors import ImageError
+
+SIFT_NUM_FEATURES = 2000
+SIFT_CONTRAST_THRESHOLD = 1e-5
+MODEL_IMAGE_SIZE = (160, 120)  # (width, height), the official visual input size
+# Bump when anything that changes cached results changes (detector, image policy, resize).
+_CACHE_VERSION = 1
+
+
+@dataclass
+class Features:
+    """keypoints (N, 2) float32 pixels (x, y); descriptors (N, 128) float32."""
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.keypoints.shape[0])
+
+
+@dataclass
+class Matches:
+    """1-NN matches from image 0 to image 1 (one per keypoint of image 0, no filtering).
+
+    matches (M, 2) int64 [idx0, idx1]; distances (M,) float32 L2 descriptor distance of the
+    nearest neighbour; ratios (M,) float32 d1/d2 (Lowe's ratio: 0 when image 1 has a single
+    keypoint, 1 when both distances are 0); mutual (M,) bool, idx0 is also the nearest
+    neighbour of idx1 in image 0.
+    """
+
+    matches: np.ndarray
+    distances: np.ndarray
+    ratios: np.ndarray
+    mutual: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.matches.shape[0])
+
+    def subset(self, idx: np.ndarray) -> "Matches":
+        """The matches at ``idx`` (indices or a boolean mask), in that order."""
+        return Matches(self.matches[idx], self.distances[idx], self.ratios[idx], self.mutual[idx])
+
+    @staticmethod
+    def identity(n: int) -> "Matches":
+        """Match i of image 0 to point i of image 1, for already-corresponding point lists."""
+        idx = np.arange(n, dtype=np.int64)
+        return Matches(
+            np.stack([idx, idx], axis=1),
+            np.zeros(n, np.float32),
+            np.full(n, np.nan, np.float32),
+            np.ones(n, bool),
+        )
+
+
+@dataclass
+class ImageFeatures:
+    """Everything the pipeline needs from one image: size (w, h), SIFT, the model input."""
+
+    image_size: tuple[int, int]
+    features: Features
+    model_image: np.ndarray
+
+
+# ----------------------------------------------------------------------------- images
+
+
+def to_rgb_uint8(img: np.ndarray) -> np.ndarray:
+    """Any OpenCV-style array -> (H, W, 3) uint8 RGB. Input channel order is taken as RGB(A)."""
+    a = np.asarray(img)
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[:, :, 0]
+    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (3, 4)):
+        raise ImageError(f"image must be (H, W), (H, W, 3) or (H, W, 4), got shape {a.shape}")
+    if a.shape[0] == 0 or a.shape[1] == 0:
+        raise ImageError("image is empty")
+    if a.dtype != np.uint8:
+        a = _scale_to_uint8(a)
+    if a.ndim == 2:
+        a = cv2.cvtColor(a, cv2.COLOR_GRAY2RGB)
+    elif a.shape[2] == 4:
+        a = np.ascontiguousarray(a[:, :, :3])
+    return np.ascontiguousarray(a)
+
+
+def _scale_to_uint8(a: np.ndarray) -> np.ndarray:
+    f = a.astype(np.float64)
+    f[~np.isfinite(f)] = 0.0
+    if a.dtype.kind in "ui" and a.dtype.itemsize == 1:
+        return np.clip(f, 0, 255).astype(np.uint8)
+    peak = float(f.max()) if f.size else 0.0
+    if a.dtype.kind == "f" and 0.0 < peak <= 1.0:
+        peak = 1.0  # float images in [0, 1] keep their absolute brightness
+    scale = 255.0 / peak if peak > 0 else 0.0
+    return np.clip(np.rint(f * scale), 0, 255).astype(np.uint8)
+
+
+def load_image(path: str | os.PathLike) -> np.ndarray:
+    """Read an image file -> (H, W, 3) uint8 RGB (see the module docstring for the policy)."""
+    p = Path(path)
+    if not p.exists():
+        raise ImageError(f"image not found: {p}")
+    if not p.is_file():
+        raise ImageError(f"image path is not a file: {p}")
+    if not os.access(p, os.R_OK):
+        raise ImageError(f"image is not readable (permission denied): {p}")
+    if p.stat().st_size == 0:
+        raise ImageError(f"image file is empty: {p}")
+    # IMREAD_COLOR | IMREAD_ANYDEPTH: 3 channels, 16-bit kept, EXIF orientation applied
+    # (OpenCV skips the orientation only for IMREAD_UNCHANGED / IMREAD_IGNORE_ORIENTATION).
+    img = cv2.imread(str(p), cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
+    if img is None or img.size == 0:
+        raise ImageError(f"cannot decode image (not an image, truncated or unsupported): {p}")
+    return to_rgb_uint8(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+
+
+# ----------------------------------------------------------------------------- SIFT
+
+
+def detect(img_rgb: np.ndarray, num_features: int = SIFT_NUM_FEATURES) -> Features:
+    """SIFT on an RGB uint8 image -> Features with N ≤ num_features.
+
+    img_rgb: (H, W, 3) uint8 RGB (grey (H, W) accepted). OpenCV's SIFT can return one more
+    keypoint than asked for (ties in retainBest); the strongest ``num_features`` by response
+    are kept, in SIFT's own order.
+    """
+    img = to_rgb_uint8(img_rgb)
+    grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    sift = cv2.SIFT_create(nfeatures=num_features, contrastThreshold=SIFT_CONTRAST_THRESHOLD)
+    kps, desc = sift.detectAndCompute(grey, None)
+    if not kps or desc is None:
+        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32))
+    pts = np.array([k.pt for k in kps], dtype=np.float32)
+    desc = np.asarray(desc, dtype=np.float32)
+    if len(kps) > num_features:
+        resp = np.array([k.response for k in kps], dtype=np.float32)
+        keep = np.sort(np.argsort(-resp, kind="stable")[:num_features])
+        pts, desc = pts[keep], desc[keep]
+    return Features(np.ascontiguousarray(pts), np.ascontiguousarray(desc))
+
+
+# ----------------------------------------------------------------------------- matching
+
+
+def _squared_distances(d0: np.ndarray, d1: np.ndarray) -> np.ndarray:
+    """(N0, N1) squared L2 distances, exact for OpenCV SIFT descriptors.
+
+    OpenCV's SIFT descriptors are integers 0..255 stored as float32 (norm ≈ 512), so every
+    partial sum of |a|², |b|² and a·b is an integer below 2^24 and float32 BLAS is exact.
+    Other descriptors go through float64 so that the nearest neighbour is still exact to
+    rounding.
+    """
+    integral = (
+        d0.size and d1.size
+        and np.all(d0 == np.round(d0)) and np.all(d1 == np.round(d1))
+        and max(np.abs(d0).max(), np.abs(d1).max()) <= 255
+    )
+    dt = np.float32 if integral else np.float64
+    a = d0.astype(dt, copy=False)
+    b = d1.astype(dt, copy=False)
+    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
+    np.maximum(d2, 0, out=d2)
+    return d2
+
+
+def match_nn(f0: Features, f1: Features) -> Matches:
+    """1-NN (squared L2) from every keypoint of image 0 to image 1, no filtering.
+
+    Returns M = N0 matches (0 when either image has no keypoints), with the ratio and
+    mutual-NN flags as side information.
+    """
+    n0, n1 = len(f0), len(f1)
+    if n0 == 0 or n1 == 0:
+        return Matches(np.zeros((0, 2), np.int64), np.zeros(0, np.float32),
+                       np.zeros(0, np.float32), np.zeros(0, bool))
+    d2 = _squared_distances(f0.descriptors, f1.descriptors)
+    rows = np.arange(n0)
+    nn = np.argmin(d2, axis=1)
+    best = d2[rows, nn].astype(np.float64)
+    if n1 > 1:
+        # Second best: mask out the best column and take the minimum again (cheaper than a sort).
+        saved = d2[rows, nn].copy()
+        d2[rows, nn] = np.inf
+        second = d2.min(axis=1).astype(np.float64)
+        d2[rows, nn] = saved
+    else:
+        second = np.full(n0, np.inf)
+    back = np.argmin(d2, axis=0)
+    d1n, d2n = np.sqrt(best), np.sqrt(second)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(d2n > 0, d1n / d2n, 1.0)
+    return Matches(
+        np.stack([rows, nn], axis=1).astype(np.int64),
+        d1n.astype(np.float32),
+        ratio.astype(np.float32),
+        back[nn] == rows,
+    )
+
+
+# ----------------------------------------------------------------------------- model input
+
+
+def model_image(img_rgb: np.ndarray) -> np.ndarray:
+    """The visual input of the network: (H, W, 3) uint8 RGB -> (3, 120, 160) float32 0–255.
+
+    ``cv2.resize(..., (160, 120), INTER_LINEAR)`` on the uint8 image (aspect ratio not kept,
+    no /255, no mean/std), exactly as the official training data loader.
+    """
+    img = to_rgb_uint8(img_rgb)
+    if img.shape[:2] != (MODEL_IMAGE_SIZE[1], MODEL_IMAGE_SIZE[0]):
+        img = cv2.resize(img, MODEL_IMAGE_SIZE, interpolation=cv2.INTER_LINEAR)
+    return np.ascontiguousarray(img.transpose(2, 0, 1).astype(np.float32))
+
+
+def extract(img_rgb: np.ndarray, num_features: int = SIFT_NUM_FEATURES) -> ImageFeatures:
+    """SIFT and the model input of one RGB image."""
+    img = to_rgb_uint8(img_rgb)
+    return ImageFeatures((img.shape[1], img.shape[0]), detect(img, num_features), model_image(img))
+
+
+# ----------------------------------------------------------------------------- cache
+
+
+def _extract_timed(path: Path, num_features: int, timings: dict[str, float]) -> ImageFeatures:
+    def add(name: str, t0: float) -> None:
+        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    img = load_image(path)
+    add("read", t0)
+    t0 = time.perf_counter()
+    feats = detect(img, num_features)
+    add("sift", t0)
+    t0 = time.perf_counter()
+    mimg = model_image(img)
+    add("resize", t0)
+    return ImageFeatures((img.shape[1], img.shape[0]), feats, mimg)
+
+
+class FeatureCache:
+    """Computes each image's ImageFeatures once.
+
+    In memory (an LRU of ``max_items`` entries) and, with ``directory``, on disk as one .npz
+    per image, keyed by the resolved path, file size, mtime and the SIFT settings, so an
+    edited image or changed settings never reuse stale features. Disk writes are atomic, so
+    concurrent processes may share a directory.
+    """
+
+    def __init__(self, directory: str | os.PathLike | None = None,
+                 num_features: int = SIFT_NUM_FEATURES, max_items: int = 256) -> None:
+        self.directory = Path(directory) if directory is not None else None
+        self.num_features = int(num_features)
+        self.max_items = int(max_items)
+        self._mem: OrderedDict[str, ImageFeatures] = OrderedDict()
+        self.hits = 0
+        self.misses = 0
+
+    def _key(self, p: Path) -> str:
+        st = p.stat()
+        parts = [str(p.resolve()), str(st.st_size), str(st.st_mtime_ns), str(self.num_features),
+                 repr(SIFT_CONTRAST_THRESHOLD), cv2.__version__, str(_CACHE_VERSION)]
+        return hashlib.sha1("\0".join(parts).encode()).hexdigest()
+
+    def get(self, path: str | os.PathLike,
+            timings: dict[str, float] | None = None) -> ImageFeatures:
+        """ImageFeatures of the image at ``path`` (raises ImageError like load_image).
+
+        With ``timings``, the seconds spent reading, detecting and resizing are added to its
+        "read", "sift" and "resize" entries (nothing when the features came from the cache).
+        """
+        p = Path(path)
+        if not p.is_file():
+            load_image(p)  # raises the right ImageError
+        key = self._key(p)
+        item = self._mem.get(key)
+        if item is not None:
+            self._mem.move_to_end(key)
+            self.hits += 1
+            return item
+        item = self._load_disk(key)
+        if item is None:
+            self.misses += 1
+            item = _extract_timed(p, self.num_features, timings if timings is not None else {})
+            self._save_disk(key, item)
+        else:
+            self.hits += 1
+        self._mem[key] = item
+        while len(self._mem) > self.max_items:
+            self._mem.popitem(last=False)
+        return item
+
+    def _file(self, key: str) -> Path | None:
+        return None if self.directory is None else self.directory / f"{key}.npz"
+
+    def _load_disk(self, key: str) -> ImageFeatures | None:
+        f = self._file(key)
+        if f is None or not f.is_file():
+            return None
+        try:
+            with np.load(f) as z:
+                w, h = (int(v) for v in z["image_size"])
+                return ImageFeatures((w, h), Features(z["keypoints"], z["descriptors"]),
+                                     z["model_image"])
+        except Exception:  # noqa: BLE001 - a corrupt cache entry is recomputed, never fatal
+            return None
+
+    def _save_disk(self, key: str, item: ImageFeatures) -> None:
+        f = self._file(key)
+        if f is None:
+            return
+        f.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=f.parent, prefix=f".{key}.", suffix=".npz.tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez(fh, image_size=np.array(item.image_size, np.int64),
+                         keypoints=item.features.keypoints,
+                         descriptors=item.features.descriptors,
+                         model_image=item.model_image)
+            os.replace(tmp, f)
+        except BaseException:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+            raise

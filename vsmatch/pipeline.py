@@ -1,0 +1,406 @@
+"""The one flow: images + intrinsics -> SIFT -> 1-NN matches -> (pruner) -> robust E -> R, t.
+
+Everything that estimates a pose (the CLI, the Python API, batch and evaluation) goes
+through :class:`TwoViewEstimator` or :func:`estimate_from_matches`.
+
+Methods (``METHODS``):
+
+* ``ransac``, ``magsac``, ``accurate``, ``poselib``: the classic estimator on all M
+  nearest-neighbour matches.
+* ``ratio+X``: Lowe's ratio test (d1/d2 < 0.8) on the NN matches, then X on the survivors,
+  in increasing ratio order.
+* ``vsformer``: the network's own E (weighted eight-point); inliers are the matches whose
+  squared symmetric epipolar distance under that E is below (threshold_px / f)² with f the
+  mean focal length of both cameras (the pixel threshold converted to normalised units and
+  squared, because the distance is squared).
+* ``vsformer+X``: robust method X on the matches the network keeps, in score order; the
+  inlier mask is mapped back to all M input matches.
+
+R, t always come from E with the cheirality check (``geometry.pose_from_essential``) over the
+inliers. ``PoseResult.scores`` are the network's per-match probabilities for vsformer
+methods; classic methods have no score and report their inlier mask as 1.0 / 0.0.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vsmatch import robust
+from vsmatch.camera import Camera, CameraLike, as_camera, normalize_points
+from vsmatch.errors import (
+    DegenerateGeometryError,
+    EstimationError,
+    IntrinsicsError,
+    TooFewMatchesError,
+    VsmatchError,
+)
+from vsmatch.features import (
+    SIFT_NUM_FEATURES,
+    FeatureCache,
+    ImageFeatures,
+    Matches,
+    extract,
+    match_nn,
+    to_rgb_uint8,
+)
+from vsmatch.geometry import pose_from_essential
+
+# The method used when none is given (CLI, API, batch). The lead switches this to a
+# vsformer method once default weights ship.
+DEFAULT_METHOD = "magsac"
+
+CLASSIC_METHODS = robust.METHODS
+METHODS = (
+    *CLASSIC_METHODS,
+    *(f"ratio+{m}" for m in CLASSIC_METHODS),
+    "vsformer",
+    *(f"vsformer+{m}" for m in CLASSIC_METHODS),
+)
+LOWE_RATIO = 0.8
+MIN_MATCHES = 8
+# Identical images: nearly every NN match maps a keypoint onto itself.
+_STATIC_PX = 0.5
+_STATIC_FRACTION = 0.8
+
+
+def parse_method(method: str) -> tuple[str, str | None]:
+    """'magsac' -> ('', 'magsac'); 'ratio+magsac' -> ('ratio', 'magsac');
+    'vsformer' -> ('vsformer', None); 'vsformer+poselib' -> ('vsformer', 'poselib')."""
+    m = str(method).strip().lower()
+    if m not in METHODS:
+        raise VsmatchError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    if m == "vsformer":
+        return "vsformer", None
+    if "+" in m:
+        pre, rob = m.split("+", 1)
+        return pre, rob
+    return "", m
+
+
+def is_vsformer(method: str) -> bool:
+    return parse_method(method)[0] == "vsformer"
+
+
+@dataclass
+class PoseResult:
+    """The pose of one pair and what led to it.
+
+    R (3, 3), t (3,) unit (x2 = R x1 + t), E (3, 3); inliers (M,) bool and scores (M,) float32
+    per input match; keypoints0 (N0, 2), keypoints1 (N1, 2) float32 pixels; matches (M, 2)
+    int64; timings: seconds per stage.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    E: np.ndarray
+    inliers: np.ndarray
+    scores: np.ndarray
+    keypoints0: np.ndarray
+    keypoints1: np.ndarray
+    matches: np.ndarray
+    method: str
+    threshold: float
+    timings: dict[str, float] = field(default_factory=dict)
+    ratios: np.ndarray | None = None
+    mutual: np.ndarray | None = None
+    image_size0: tuple[int, int] | None = None
+    image_size1: tuple[int, int] | None = None
+
+    @property
+    def num_matches(self) -> int:
+        return int(self.matches.shape[0])
+
+    @property
+    def num_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+    @property
+    def T_0to1(self) -> np.ndarray:
+        """(4, 4) [R | t] (translation of unit length)."""
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.R, self.t
+        return T
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict with the documented keys (see README "Formats")."""
+        d: dict[str, Any] = {
+            "method": self.method,
+            "R": self.R.tolist(),
+            "t": self.t.reshape(3).tolist(),
+            "E": self.E.tolist(),
+            "threshold": float(self.threshold),
+            "num_matches": self.num_matches,
+            "num_inliers": self.num_inliers,
+            "timings": {k: float(v) for k, v in self.timings.items()},
+            "image_size0": list(self.image_size0) if self.image_size0 else None,
+            "image_size1": list(self.image_size1) if self.image_size1 else None,
+            "keypoints0": np.round(self.keypoints0.astype(np.float64), 3).tolist(),
+            "keypoints1": np.round(self.keypoints1.astype(np.float64), 3).tolist(),
+            "matches": self.matches.tolist(),
+            "scores": [float(s) for s in self.scores],
+            "inliers": [bool(b) for b in self.inliers],
+        }
+        return d
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The same content as numpy arrays (for .npz)."""
+        return {
+            "R": self.R, "t": self.t.reshape(3), "E": self.E,
+            "keypoints0": self.keypoints0, "keypoints1": self.keypoints1,
+            "matches": self.matches, "scores": self.scores.astype(np.float32),
+            "inliers": self.inliers.astype(bool),
+            "ratios": (self.ratios if self.ratios is not None
+                       else np.full(self.num_matches, np.nan, np.float32)),
+            "mutual": (self.mutual if self.mutual is not None
+                       else np.zeros(self.num_matches, bool)),
+            "method": np.array(self.method), "threshold": np.array(float(self.threshold)),
+            "num_matches": np.array(self.num_matches), "num_inliers": np.array(self.num_inliers),
+        }
+
+
+class _Timer:
+    def __init__(self, timings: dict[str, float], name: str) -> None:
+        self.timings, self.name = timings, name
+
+    def __enter__(self) -> "_Timer":
+        self.t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.timings[self.name] = self.timings.get(self.name, 0.0) + time.perf_counter() - self.t0
+
+
+_PRUNERS: dict[tuple, Any] = {}
+
+
+def default_pruner(backend: str = "torch", weights: str = "default", device: str = "cpu",
+                   onnx: str | None = None):
+    """One pruner per configuration per process (loading weights is not free)."""
+    from vsmatch.runtime import get_pruner
+
+    key = (backend, str(weights), device, onnx)
+    if key not in _PRUNERS:
+        _PRUNERS[key] = get_pruner(backend=backend, weights=weights, device=device, onnx=onnx)
+    return _PRUNERS[key]
+
+
+def check_baseline(p0: np.ndarray, p1: np.ndarray) -> None:
+    """Raise DegenerateGeometryError when nearly all matches stay put (identical images)."""
+    disp = np.linalg.norm(np.asarray(p1, np.float64) - np.asarray(p0, np.float64), axis=1)
+    frac = float((disp < _STATIC_PX).mean()) if len(disp) else 0.0
+    if frac > _STATIC_FRACTION:
+        raise DegenerateGeometryError(
+            f"no baseline: {100 * frac:.0f}% of the {len(disp)} matches move less than "
+            f"{_STATIC_PX} px (are the two images identical?)"
+        )
+
+
+def estimate_from_matches(
+    kpts0: np.ndarray,
+    kpts1: np.ndarray,
+    matches: Matches,
+    cam0: Camera,
+    cam1: Camera,
+    model_img0: np.ndarray | None = None,
+    model_img1: np.ndarray | None = None,
+    method: str = DEFAULT_METHOD,
+    pruner: Any = None,
+    threshold: float = 1.0,
+    prob: float = 0.999,
+    max_iters: int = 10000,
+    ratio: float = LOWE_RATIO,
+    timings: dict[str, float] | None = None,
+) -> PoseResult:
+    """Everything after the front end, for one pair.
+
+    kpts0 (N0, 2), kpts1 (N1, 2) pixels; matches: M NN matches; model_img0/1 (3, 120, 160)
+    float32 (needed by vsformer methods only); pruner: a runtime Pruner (default: the torch
+    backend with the default weights). threshold in pixels. Raises TooFewMatchesError
+    (M < 8), DegenerateGeometryError (no baseline / no cheirality) or EstimationError.
+    """
+    prefix, rob = parse_method(method)
+    method = str(method).strip().lower()
+    timings = {} if timings is None else timings
+    mi = np.asarray(matches.matches, np.int64).reshape(-1, 2)
+    M = len(mi)
+    if M < MIN_MATCHES:
+        raise TooFewMatchesError(f"only {M} matches; at least {MIN_MATCHES} are needed")
+    k0 = np.asarray(kpts0, np.float32).reshape(-1, 2)
+    k1 = np.asarray(kpts1, np.float32).reshape(-1, 2)
+    p0 = k0[mi[:, 0]].astype(np.float64)
+    p1 = k1[mi[:, 1]].astype(np.float64)
+    check_baseline(p0, p1)
+
+    with _Timer(timings, "normalize"):
+        x0n = normalize_points(p0, cam0)
+        x1n = normalize_points(p1, cam1)
+
+    kw = dict(threshold=threshold, prob=prob, max_iters=max_iters)
+    inliers = np.zeros(M, bool)
+    scores: np.ndarray | None = None
+    if prefix == "vsformer":
+        if model_img0 is None or model_img1 is None:
+            raise VsmatchError(f"method {method} needs both images (the network's visual input)")
+        if pruner is None:
+            pruner = default_pruner()
+        xn = np.concatenate([x0n, x1n], axis=1).astype(np.float32)
+        with _Timer(timings, "prune"):
+            out = pruner(xn, model_img0, model_img1)
+        scores = np.asarray(out.scores, np.float32).reshape(M)
+        if rob is None:
+            E = np.asarray(out.E, np.float64).reshape(3, 3)
+            thr_n = float(threshold) / robust.mean_focal(cam0, cam1)
+            inliers = np.asarray(out.epi, np.float64).reshape(M) < thr_n**2
+        else:
+            idx = np.asarray(out.kept, np.int64).reshape(-1)
+            if len(idx) < robust.MIN_POINTS:
+                raise TooFewMatchesError(f"the network kept only {len(idx)} matches")
+            with _Timer(timings, "robust"):
+                E, m = robust.estimate_essential(p0[idx], p1[idx], cam0, cam1, rob, **kw)
+            inliers[idx[m]] = True
+    elif prefix == "ratio":
+        r = np.asarray(matches.ratios, np.float64).reshape(M)
+        idx = np.flatnonzero(r < ratio)
+        idx = idx[np.argsort(r[idx], kind="stable")]
+        if len(idx) < MIN_MATCHES:
+            raise TooFewMatchesError(
+                f"only {len(idx)} matches pass the ratio test; at least {MIN_MATCHES} are needed"
+            )
+        with _Timer(timings, "robust"):
+            E, m = robust.estimate_essential(p0[idx], p1[idx], cam0, cam1, rob, **kw)
+        inliers[idx[m]] = True
+    else:
+        with _Timer(timings, "robust"):
+            E, inliers = robust.estimate_essential(p0, p1, cam0, cam1, rob, **kw)
+    if E is None:
+        raise EstimationError(f"{method} found no essential matrix for this pair")
+
+    with _Timer(timings, "pose"):
+        vote = inliers
+        if vote.sum() < robust.MIN_POINTS and prefix == "vsformer":
+            # Too few under the threshold: let the most epipolar-consistent tenth vote.
+            epi = np.asarray(out.epi, np.float64).reshape(M)
+            vote = np.zeros(M, bool)
+            vote[np.argsort(epi)[: max(robust.MIN_POINTS, M // 10)]] = True
+        R, t, _ = pose_from_essential(E, x0n, x1n, mask=vote)
+    if scores is None:
+        scores = inliers.astype(np.float32)
+    return PoseResult(
+        R=R, t=t, E=np.asarray(E, np.float64).reshape(3, 3), inliers=inliers, scores=scores,
+        keypoints0=k0, keypoints1=k1, matches=mi, method=method, threshold=float(threshold),
+        timings=timings, ratios=np.asarray(matches.ratios, np.float32),
+        mutual=np.asarray(matches.mutual, bool),
+    )
+
+
+ImageLike = "str | os.PathLike | np.ndarray"
+
+
+class TwoViewEstimator:
+    """The whole flow, reusable across pairs (features cached, the pruner loaded once).
+
+    Images are file paths or arrays ((H, W, 3) uint8 **RGB**, or grey); intrinsics are
+    Camera objects, (3, 3) arrays or intrinsics files.
+    """
+
+    def __init__(
+        self,
+        method: str = DEFAULT_METHOD,
+        weights: str = "default",
+        backend: str = "torch",
+        device: str = "cpu",
+        threshold: float = 1.0,
+        prob: float = 0.999,
+        max_iters: int = 10000,
+        onnx: str | None = None,
+        num_features: int = SIFT_NUM_FEATURES,
+        cache: FeatureCache | None = None,
+        pruner: Any = None,
+    ) -> None:
+        parse_method(method)
+        self.method = str(method).strip().lower()
+        self.weights, self.backend, self.device, self.onnx = weights, backend, device, onnx
+        self.threshold, self.prob, self.max_iters = float(threshold), float(prob), int(max_iters)
+        self.num_features = int(num_features)
+        self.cache = cache if cache is not None else FeatureCache(num_features=num_features)
+        self._pruner = pruner
+
+    @property
+    def pruner(self):
+        """The network backend, loaded on first use (only vsformer methods need it)."""
+        if self._pruner is None:
+            self._pruner = default_pruner(self.backend, self.weights, self.device, self.onnx)
+        return self._pruner
+
+    def features(self, img: Any, timings: dict[str, float] | None = None) -> ImageFeatures:
+        """ImageFeatures of a path (cached) or an RGB array."""
+        if isinstance(img, (str, os.PathLike)):
+            return self.cache.get(img, timings=timings)
+        t = {} if timings is None else timings
+        with _Timer(t, "sift"):
+            return extract(to_rgb_uint8(img), self.num_features)
+
+    def estimate(self, img0: Any, img1: Any, K0: CameraLike, K1: CameraLike | None = None,
+                 method: str | None = None) -> PoseResult:
+        """Pose of image 1 relative to image 0 (x1 = R x0 + t)."""
+        t_start = time.perf_counter()
+        timings: dict[str, float] = {}
+        cam0 = as_camera(K0)
+        cam1 = as_camera(K1) if K1 is not None else cam0
+        f0 = self.features(img0, timings)
+        f1 = self.features(img1, timings)
+        _check_size(cam0, f0.image_size, 0)
+        _check_size(cam1, f1.image_size, 1)
+        with _Timer(timings, "match"):
+            matches = match_nn(f0.features, f1.features)
+        method = self.method if method is None else method
+        res = estimate_from_matches(
+            f0.features.keypoints, f1.features.keypoints, matches, cam0, cam1,
+            f0.model_image, f1.model_image, method=method,
+            pruner=self.pruner if is_vsformer(method) else None,
+            threshold=self.threshold, prob=self.prob, max_iters=self.max_iters, timings=timings,
+        )
+        res.image_size0, res.image_size1 = f0.image_size, f1.image_size
+        timings["total"] = time.perf_counter() - t_start
+        return res
+
+    def estimate_points(self, pts0: np.ndarray, pts1: np.ndarray, K0: CameraLike,
+                        K1: CameraLike | None = None, img0: Any = None, img1: Any = None,
+                        method: str | None = None) -> PoseResult:
+        """Pose from given pixel correspondences (N, 2) + (N, 2); images only for vsformer."""
+        a = np.asarray(pts0, np.float64).reshape(-1, 2)
+        b = np.asarray(pts1, np.float64).reshape(-1, 2)
+        if len(a) != len(b):
+            raise VsmatchError(f"points1 and points2 differ in length: {len(a)} vs {len(b)}")
+        cam0 = as_camera(K0)
+        cam1 = as_camera(K1) if K1 is not None else cam0
+        method = self.method if method is None else method
+        m0 = m1 = None
+        if is_vsformer(method):
+            if img0 is None or img1 is None:
+                raise VsmatchError(f"method {method} needs image1 and image2")
+            m0 = self.features(img0).model_image
+            m1 = self.features(img1).model_image
+        return estimate_from_matches(
+            a.astype(np.float32), b.astype(np.float32), Matches.identity(len(a)), cam0, cam1,
+            m0, m1, method=method, pruner=self.pruner if is_vsformer(method) else None,
+            threshold=self.threshold, prob=self.prob, max_iters=self.max_iters,
+        )
+
+
+def _check_size(cam: Camera, size: tuple[int, int], which: int) -> None:
+    if cam.width and cam.height and (cam.width, cam.height) != tuple(size):
+        raise IntrinsicsError(
+            f"intrinsics of image {which} are for {cam.width}x{cam.height}, "
+            f"but the image is {size[0]}x{size[1]}"
+        )
+
+
+def estimate_pose(img0: Any, img1: Any, K0: CameraLike, K1: CameraLike | None = None,
+                  method: str = DEFAULT_METHOD, **kwargs: Any) -> PoseResult:
+    """The whole flow for one pair: ``TwoViewEstimator(method, **kwargs).estimate(...)``."""
+    return TwoViewEstimator(method=method, **kwargs).estimate(img0, img1, K0, K1)

@@ -1,0 +1,70 @@
+"""Pruner backends: VSFormer in PyTorch or onnxruntime behind one interface.
+
+A pruner is called as ``pruner(xn (N,4) float32, img0 (3,120,160) float32, img1)`` and
+returns a :class:`PrunerOutput`. The backends are imported only when asked for, so that
+``import vsmatch`` stays light and the ONNX backend runs without torch.
+"""
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from vsmatch.errors import VsmatchError, WeightsError
+
+BACKENDS = ("torch", "onnx")
+DEVICES = ("cpu", "cuda")
+
+
+@dataclass
+class PrunerOutput:
+    """What a pruner gives for one pair of N correspondences.
+
+    scores (N,) float32 in [0, 1], the inlier probability of each input correspondence;
+    E (3, 3) float64, the network's essential matrix (weighted eight-point, no rank-2
+    projection, sign arbitrary); kept (K,) int64 indices into 0..N-1 of the correspondences
+    the network keeps after its last pruning, ordered by decreasing score; epi (N,) float64,
+    the squared symmetric epipolar distance of every input correspondence under E
+    (normalised units², as the official ``y_hat``).
+    """
+
+    scores: np.ndarray
+    E: np.ndarray
+    kept: np.ndarray
+    epi: np.ndarray
+
+
+class Pruner(Protocol):
+    def __call__(self, xn: np.ndarray, img0: np.ndarray, img1: np.ndarray) -> PrunerOutput: ...
+
+
+def _load(module: str, name: str):
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        raise VsmatchError(f"backend {module} is not available: {exc}") from None
+    return getattr(mod, name)
+
+
+def get_pruner(backend: str = "torch", weights: str = "default", device: str = "cpu",
+               onnx: str | None = None) -> Pruner:
+    """A ready pruner.
+
+    backend "torch": ``TorchPruner(weights, device)`` with weights "default" (the shipped
+    file) or a path. backend "onnx": ``OnnxPruner(path)`` with path = ``onnx``, or
+    ``weights`` when that names a ``.onnx`` file.
+    """
+    if backend not in BACKENDS:
+        raise VsmatchError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
+    if device not in DEVICES:
+        raise VsmatchError(f"unknown device {device!r}; choose from {', '.join(DEVICES)}")
+    if backend == "torch":
+        cls = _load("vsmatch.runtime.torch_backend", "TorchPruner")
+        return cls(weights=weights, device=device)
+    path = onnx if onnx is not None else (weights if str(weights).endswith(".onnx") else None)
+    if path is None:
+        raise WeightsError("the onnx backend needs an ONNX file: pass --onnx FILE")
+    cls = _load("vsmatch.runtime.onnx_backend", "OnnxPruner")
+    return cls(path)
