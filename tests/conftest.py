@@ -1,0 +1,67 @@
+"""Shared fixtures.
+
+``shared_data`` is ../shared/data relative to the repository root. Tests that use it FAIL
+(never skip) when it is missing: a run that silently skipped the real-data checks would
+look green without testing anything.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
+EXAMPLE_PAIR = REPO_ROOT / "examples" / "pair"
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    return REPO_ROOT
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """Path to ../shared/data; fails the test with a clear message when it is absent."""
+    if not (SHARED_DATA.is_dir() and any(SHARED_DATA.iterdir())):
+        pytest.fail(
+            f"real test data not found at {SHARED_DATA}: these tests need the shared data "
+            "folder next to the repository (../shared/data)",
+            pytrace=False,
+        )
+    return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def example_pair() -> Path:
+    """examples/pair (committed; regenerate with examples/make_example.py)."""
+    for name in ("image0.png", "image1.png", "K.txt", "pose_gt.txt"):
+        if not (EXAMPLE_PAIR / name).is_file():
+            pytest.fail(f"example pair file missing: {EXAMPLE_PAIR / name}", pytrace=False)
+    return EXAMPLE_PAIR
+
+
+def read_gt_pair(folder: Path, index: int) -> dict:
+    """Line ``index`` (0-based, comments skipped) of folder/pairs_gt.txt as paths and arrays."""
+    lines = [ln for ln in (folder / "pairs_gt.txt").read_text().splitlines()
+             if ln.strip() and not ln.lstrip().startswith("#")]
+    tok = lines[index].split()
+    v = np.array([float(x) for x in tok[4:]])
+    return {
+        "image0": folder / tok[0], "image1": folder / tok[1],
+        "K0": v[0:9].reshape(3, 3), "K1": v[9:18].reshape(3, 3), "T": v[18:34].reshape(4, 4),
+    }
+
+
+def run_cli(*args: str, cwd: Path | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
+    """``python -m vsmatch.cli ARGS`` in a subprocess (the same app as the console script)."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return subprocess.run(
+        [sys.executable, "-m", "vsmatch.cli", *map(str, args)],
+        cwd=str(cwd or REPO_ROOT), env=env, capture_output=True, text=True, timeout=timeout,
+    )
