@@ -1,0 +1,15 @@
+"""VSFormer (AAAI 2024), one module per paper component.
+
+``VSFormer(config=None)`` builds the network; ``load(path_or_"default")`` returns it with weights
+in eval mode.  See :class:`vsmatch.model.vsformer.VSFormer` for the input/output contract.
+
+    blocks.py    ResBlock, PointCN, TransformerLayer, attention kernels, BN folding
+    visual.py    VCExtractor (ResNet-34 stem + layer1, cross-attention, MLP)
+    fusion.py    VSFusion / VSFusionLight
+    context.py   ContextFormer: kNN graph, graph attention block, annular conv,
+                 length-similarity attention, pruning, inlier predictor
+    vsformer.py  the whole network, its config, loading
+"""
+from .vsformer import DEFAULT_WEIGHTS, INJECT_KEYS, MIN_POINTS, VSFormer, VSFormerConfig, load
+
+__all__ = ["VSFormer", "VSFormerConfig", "load", "DEFAULT_WEIGHTS", "INJECT_KEYS", "MIN_POINTS"]

@@ -1,0 +1,324 @@
+"""VSFormer, the whole network, and its configuration.
+
+Official ``VSFormer.forward`` (``models/vsformer.py:471-494``), layer by layer:
+
+    x (B, 1, N, 4) normalised [x1, y1, x2, y2], img1, img2 (B, 3, 120, 160) RGB 0-255
+    embed (Linear 4->C, BN, GELU) + encoder1 (4 ResBlocks)          f1 (B, N, C)
+    context1 = ContextFormer(k=9)           -> w0_it1, w1_it1 (B, N), keep idx_prune1 (B, N1)
+    x_it2 = x[idx_prune1], plus relu(tanh(w0_it1)), relu(tanh(w1_it1)) at the kept points
+             (detached) -> reembed (Linear 6->C, BN, GELU)           spatial cues (B, N1, C)
+    visual = VCExtractor(img1, img2)                                 visual cues (B, M, C)
+    fusion = VSFusion(spatial, visual)                               (B, N1, C)
+    encoder2 (ResBlock 2C->C with projection + 3 ResBlocks) on cat(spatial, fusion)
+    context2 = ContextFormer(k=6, predict) -> w0_it2, w1_it2 (B, N1), keep idx_prune2 (B, N2),
+             inlier predictor on the kept features -> w2 (B, 2, N2)
+    e_hat = weighted eight-point on x[idx_prune2_orig] with w2        (B, 9)
+    y_hat = symmetric epipolar distance of all N inputs under e_hat   (B, N)
+
+N1 = N // 2, N2 = N1 // 2.  Any N >= 16 works (k = 9 needs N >= 9, k = 6 needs N1 >= 6).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..errors import TooFewMatchesError, WeightsError
+from ..geometry import symmetric_epipolar_distance, weighted_eight_point
+from .blocks import FastModule, LinearBN, ResBlock
+from .context import ContextFormer, gather_points
+from .fusion import VSFusion, VSFusionLight
+from .visual import VCExtractor
+
+__all__ = ["VSFormerConfig", "VSFormer", "load", "DEFAULT_WEIGHTS", "MIN_POINTS", "INJECT_KEYS"]
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "vsformer_default.safetensors"
+MIN_POINTS = 16
+INJECT_KEYS = ("knn_it1", "idx_prune1", "knn_it2", "idx_prune2")
+VARIANTS = ("default", "light")
+
+
+@dataclass(frozen=True)
+class VSFormerConfig:
+    """Hyper-parameters; the defaults are the official ones (``config.py``, ``models/vsformer.py``).
+
+    variant: "default" (VSFusion with pooling + transformer) or "light" (one cross-attention).
+    channels: C, the width of every point feature (official ``net_channels``).
+    image_size: (H, W) of the visual input; the M = (H/4)(W/4) CNN tokens are also the number of
+        VSFusion pool clusters (official ``space_dim`` = 1200).
+    k: neighbours of the kNN graph in iteration 1 and 2 (each divisible by 3: AnnularConv).
+    keep_ratio: share kept by each pruning (0.5 -> ``n // 2``).
+    heads: attention heads of every TransformerLayer (the cross-attentions have one).
+    cnn_channels, visual_hidden: ResNet layer1 width and the visual MLP's hidden width.
+    """
+
+    variant: str = "default"
+    channels: int = 128
+    image_size: tuple[int, int] = (120, 160)
+    k: tuple[int, int] = (9, 6)
+    keep_ratio: float = 0.5
+    heads: int = 4
+    cnn_channels: int = 64
+    visual_hidden: int = 96
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown VSFormer variant {self.variant!r} (expected one of {VARIANTS})")
+        object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
+        object.__setattr__(self, "k", tuple(int(v) for v in self.k))
+        H, W = self.image_size
+        if H % 4 or W % 4:
+            raise ValueError("image_size must be divisible by 4")
+        if any(kk % 3 or kk < 3 for kk in self.k) or len(self.k) != 2:
+            raise ValueError("k must be two neighbour counts divisible by 3")
+
+    @property
+    def tokens(self) -> int:
+        """M: visual tokens = pool clusters (1200 for 120x160)."""
+        return (self.image_size[0] // 4) * (self.image_size[1] // 4)
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "VSFormerConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown VSFormer config fields: {sorted(unknown)}")
+        return cls(**d)
+
+    @classmethod
+    def light(cls, **kw: Any) -> "VSFormerConfig":
+        return cls(variant="light", **kw)
+
+
+class VSFormer(FastModule):
+    """The VSFormer network (default or light variant).
+
+    ``net(x, img1, img2, inject=None, intermediates=False)`` with
+        x (B, 1, N, 4) (or (B, N, 4)) normalised correspondences [x1, y1, x2, y2],
+        img1, img2 (B, 3, H, W) (or the official (B, 1, 3, H, W)) raw RGB floats 0-255,
+        inject: optional dict with any of ``knn_it1`` (B, N, 9), ``idx_prune1`` (B, N1),
+            ``knn_it2`` (B, N1, 6), ``idx_prune2`` (B, N2) replacing the network's own discrete
+            decisions (fidelity tests; the official fixtures' recorded indices).
+    returns a dict:
+        ``logits``: [w0_it1 (B, N), w1_it1 (B, N), w0_it2 (B, N1), w1_it2 (B, N1),
+                     w2_mask (B, N2)] -- the five supervised logit sets, each in its stage's
+                     order (iteration 2 in ``idx_prune1`` order, w2 in ``idx_prune2`` order),
+        ``w2`` (B, 2, N2): both inlier-predictor channels (0: mask logit, 1: 8-point log-weight),
+        ``idx_prune1`` (B, N1) into 0..N-1, ``idx_prune2`` (B, N2) into 0..N1-1,
+        ``idx_prune2_orig`` (B, N2) into 0..N-1, ``knn_it1`` (B, N, 9), ``knn_it2`` (B, N1, 6),
+        ``x_it2`` (B, N1, 4), ``x_final`` (B, N2, 4): the coordinates after each pruning,
+        ``e_hat`` (B, 9): unit-norm row-major E (sign arbitrary, no rank-2 projection),
+        ``y_hat`` (B, N): symmetric epipolar distance of every input under ``e_hat`` (no grad),
+        with ``intermediates``: ``emb_it1`` (B, N, C), ``visual_cues`` (B, M, C),
+        ``vsfusion_out`` (B, N1, C), ``emb_it2`` (B, N1, C).
+    """
+
+    def __init__(self, config: VSFormerConfig | None = None) -> None:
+        super().__init__()
+        cfg = config or VSFormerConfig()
+        self.config = cfg
+        C = cfg.channels
+        self.embed = LinearBN(4, C, act="gelu")  # official mlp0
+        self.encoder1 = nn.ModuleList(ResBlock(C, C) for _ in range(4))  # resnet_blocks0
+        self.context1 = ContextFormer(C, cfg.k[0], cfg.heads, cfg.keep_ratio, predict=False)  # iter0
+        self.reembed = LinearBN(6, C, act="gelu")  # official mlp1
+        self.visual = VCExtractor(cfg.cnn_channels, cfg.visual_hidden, C)  # vc_extractor
+        if cfg.variant == "light":
+            self.fusion: nn.Module = VSFusionLight(C)
+        else:
+            self.fusion = VSFusion(C, cfg.tokens, cfg.heads)
+        self.encoder2 = nn.ModuleList(  # resnet_blocks1
+            [ResBlock(2 * C, C, proj=True)] + [ResBlock(C, C) for _ in range(3)]
+        )
+        self.context2 = ContextFormer(C, cfg.k[1], cfg.heads, cfg.keep_ratio, predict=True)  # iter1
+
+    # ------------------------------------------------------------------ helpers
+
+    def set_fast(self, fast: bool = True) -> "VSFormer":
+        """Fast fused eval path (True, default) or the plain eager reference path (False)."""
+        for m in self.modules():
+            if isinstance(m, FastModule):
+                m.fast = fast
+        return self
+
+    @property
+    def variant(self) -> str:
+        return self.config.variant
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def _check_inputs(self, x: Tensor, img1: Tensor, img2: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        if x.dim() == 4:
+            if x.shape[1] != 1:
+                raise ValueError(f"x must be (B, 1, N, 4), got {tuple(x.shape)}")
+            x = x[:, 0]
+        if x.dim() != 3 or x.shape[-1] != 4:
+            raise ValueError(f"x must be (B, 1, N, 4) or (B, N, 4), got {tuple(x.shape)}")
+        if x.shape[1] < MIN_POINTS:
+            raise TooFewMatchesError(
+                f"VSFormer needs at least {MIN_POINTS} correspondences, got {x.shape[1]}"
+            )
+        imgs = []
+        H, W = self.config.image_size
+        for img in (img1, img2):
+            if img.dim() == 5 and img.shape[1] == 1:
+                img = img[:, 0]
+            if img.dim() != 4 or tuple(img.shape[1:]) != (3, H, W) or img.shape[0] != x.shape[0]:
+                raise ValueError(f"images must be (B, 3, {H}, {W}) with B = {x.shape[0]}, got {tuple(img.shape)}")
+            imgs.append(img.to(x.dtype))
+        return x, imgs[0], imgs[1]
+
+    # ------------------------------------------------------------------ forward
+
+    def forward(
+        self,
+        x: Tensor,
+        img1: Tensor,
+        img2: Tensor,
+        inject: dict[str, Tensor] | None = None,
+        intermediates: bool = False,
+    ) -> dict[str, Any]:
+        x, img1, img2 = self._check_inputs(x, img1, img2)
+        inj = dict(inject or {})
+        unknown = set(inj) - set(INJECT_KEYS)
+        if unknown:
+            raise ValueError(f"unknown inject keys {sorted(unknown)} (allowed: {INJECT_KEYS})")
+        inj = {k: v.to(x.device, torch.long) for k, v in inj.items()}
+
+        # Stage 0: correspondence embedding.
+        f = self.embed(x)
+        for blk in self.encoder1:
+            f = blk(f)
+        emb_it1 = f
+
+        # Iteration 1.
+        r1 = self.context1(f, x, knn=inj.get("knn_it1"), keep=inj.get("idx_prune1"))
+        idx1 = r1["idx"]
+        x1 = gather_points(x, idx1)  # (B, N1, 4)
+        # Official: both logits gathered at the kept points, relu(tanh(.)), detached.
+        w0_ds = torch.gather(r1["w0"], 1, idx1)
+        w1_ds = torch.gather(r1["w1"], 1, idx1)
+        extra = torch.stack([w0_ds, w1_ds], dim=-1).detach()
+        spatial = self.reembed(torch.cat([x1, F.relu(torch.tanh(extra))], dim=-1))  # (B, N1, C)
+
+        # Visual cues and fusion (iteration 2 only, as in the official code).
+        visual = self.visual(img1, img2)  # (B, M, C)
+        fused = self.fusion(spatial, visual)  # (B, N1, C)
+        f2 = torch.cat([spatial, fused], dim=-1)
+        for blk in self.encoder2:
+            f2 = blk(f2)
+
+        # Iteration 2 + inlier predictor.
+        r2 = self.context2(f2, x1, knn=inj.get("knn_it2"), keep=inj.get("idx_prune2"))
+        idx2 = r2["idx"]
+        idx2_orig = torch.gather(idx1, 1, idx2)
+        x2 = gather_points(x1, idx2)  # (B, N2, 4)
+        w2 = r2["w2"]  # (B, 2, N2)
+        e_hat = weighted_eight_point(x2, w2)
+        with torch.no_grad():
+            y_hat = symmetric_epipolar_distance(x[..., :2], x[..., 2:], e_hat.detach())
+
+        out: dict[str, Any] = {
+            "logits": [r1["w0"], r1["w1"], r2["w0"], r2["w1"], w2[:, 0]],
+            "w2": w2,
+            "idx_prune1": idx1,
+            "idx_prune2": idx2,
+            "idx_prune2_orig": idx2_orig,
+            "knn_it1": r1["knn"],
+            "knn_it2": r2["knn"],
+            "x_it2": x1,
+            "x_final": x2,
+            "e_hat": e_hat,
+            "y_hat": y_hat,
+        }
+        if intermediates:
+            out.update(emb_it1=emb_it1, visual_cues=visual, vsfusion_out=fused, emb_it2=f2)
+        return out
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def read_safetensors(path: Path) -> tuple[dict[str, Tensor], dict[str, str]]:
+    """Tensors and metadata of a vsmatch safetensors file; WeightsError when unreadable."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as fh:
+            meta = fh.metadata() or {}
+            tensors = {k: fh.get_tensor(k) for k in fh.keys()}
+    except Exception as exc:  # safetensors raises several types for truncated/garbage files
+        raise WeightsError(f"cannot read weights {path}: {exc}".splitlines()[0]) from None
+    return tensors, meta
+
+
+def config_from_metadata(meta: dict[str, str], path: Path | str = "") -> VSFormerConfig:
+    try:
+        if "config" in meta:
+            return VSFormerConfig.from_dict(json.loads(meta["config"]))
+        return VSFormerConfig(variant=meta.get("variant", "default"))
+    except (ValueError, TypeError) as exc:
+        raise WeightsError(f"bad config in weights metadata of {path}: {exc}") from None
+
+
+def build_from_state_dict(
+    tensors: dict[str, Tensor], config: VSFormerConfig, path: Path | str = ""
+) -> VSFormer:
+    """VSFormer(config) with ``tensors`` loaded strictly; WeightsError names any mismatch."""
+    net = VSFormer(config)
+    own = net.state_dict()
+    missing = [k for k in own if k not in tensors]
+    unexpected = [k for k in tensors if k not in own]
+    if missing or unexpected:
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing (e.g. {missing[0]})")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[0]})")
+        raise WeightsError(f"weights {path} do not fit the {config.variant} VSFormer: " + ", ".join(parts))
+    for k, v in own.items():
+        if tensors[k].shape != v.shape:
+            raise WeightsError(
+                f"weights {path}: {k} has shape {tuple(tensors[k].shape)}, expected {tuple(v.shape)}"
+            )
+    net.load_state_dict({k: tensors[k].to(v.dtype) for k, v in own.items()}, strict=True)
+    return net
+
+
+def load(path: str | Path = "default", device: str | torch.device = "cpu") -> VSFormer:
+    """The network with weights, in eval mode.
+
+    path: "default" (``vsmatch/weights/vsformer_default.safetensors``), a vsmatch
+    ``.safetensors`` file (variant and config from its metadata), or an official ``.pth``
+    checkpoint (converted in memory by :mod:`weights_tools`, ``torch.load(weights_only=True)``).
+    Raises WeightsError with a one-line message for a missing or unusable file.
+    """
+    if str(path) == "default":
+        p = DEFAULT_WEIGHTS
+        if not p.is_file():
+            raise WeightsError(
+                f"default VSFormer weights not found at {p}; train them (vsmatch train) or "
+                "convert an official checkpoint (python -m weights_tools convert ...) and pass its path"
+            )
+    else:
+        p = Path(path)
+        if not p.is_file():
+            raise WeightsError(f"weights file not found: {p}")
+    if p.suffix in (".pth", ".pt", ".tar", ".ckpt"):
+        from weights_tools.convert import load_official
+
+        net = load_official(p)
+    else:
+        tensors, meta = read_safetensors(p)
+        net = build_from_state_dict(tensors, config_from_metadata(meta, p), p)
+    return net.to(device).eval()
