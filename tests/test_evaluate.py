@@ -108,3 +108,158 @@ def test_precision_recall_f1() -> None:
 def test_median_counts_failures() -> None:
     assert median_or_inf([1.0, None, 3.0]) == 3.0
     assert median_or_inf([1.0, None, None]) == math.inf
+
+
+# ----------------------------------------------------------------------------- runner pieces
+
+from pathlib import Path  # noqa: E402
+
+from vsmatch.camera import Camera  # noqa: E402
+from vsmatch.data.pairs import PairInfo, read_pairs  # noqa: E402
+from vsmatch.errors import InputError  # noqa: E402
+from vsmatch.evaluate import (  # noqa: E402
+    CLASSIC_METHODS,
+    EvalSettings,
+    build_report,
+    gt_inlier_mask,
+    load_report,
+    parse_methods,
+    resolve_distortion,
+    run_eval,
+    select_pairs,
+    summarize_method,
+    write_report,
+)
+
+
+def _rot(axis: np.ndarray, deg: float) -> np.ndarray:
+    import cv2
+
+    return cv2.Rodrigues(np.asarray(axis, np.float64) / np.linalg.norm(axis) * np.radians(deg))[0]
+
+
+def test_gt_inlier_mask_on_synthetic_geometry() -> None:
+    rng = np.random.default_rng(1)
+    K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
+    R, t = _rot([0.1, 1, 0], 10), np.array([1.0, 0.1, 0.2])
+    X = np.c_[rng.uniform(-2, 2, (200, 2)), rng.uniform(4, 8, 200)]
+    p0 = (X / X[:, 2:]) @ K.T
+    X1 = X @ R.T + t
+    p1 = (X1 / X1[:, 2:]) @ K.T
+    p1[100:, :2] += rng.uniform(40, 80, (100, 2)) * rng.choice([-1, 1], (100, 2))  # gross outliers
+    matches = np.c_[np.arange(200), np.arange(200)]
+    cam = Camera(K)
+    mask = gt_inlier_mask(p0[:, :2], p1[:, :2], matches, cam, cam, R, 3.7 * t)  # scale-free
+    assert mask[:100].all() and mask[100:].mean() < 0.1
+    # with a distorted camera, pixels made through the distortion are undistorted first
+    import cv2
+
+    dist = np.array([0.2, -0.1, 0.001, 0.002])
+    q0 = cv2.projectPoints(X, np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
+    q1 = cv2.projectPoints(X, cv2.Rodrigues(R)[0], t, K, dist)[0].reshape(-1, 2)
+    dcam = Camera(K, dist)
+    assert gt_inlier_mask(q0, q1, matches, dcam, dcam, R, t).all()
+    assert gt_inlier_mask(q0, q1, matches, cam, cam, R, t).mean() < 1.0  # ignoring it is wrong
+
+
+def test_parse_methods_and_select_pairs() -> None:
+    assert parse_methods("magsac, RANSAC,magsac") == ["magsac", "ransac"]
+    with pytest.raises(InputError, match="unknown method"):
+        parse_methods("magsac,superglue")
+    with pytest.raises(InputError):
+        parse_methods(" , ")
+    pairs = [PairInfo(f"s{i % 2}/a{i}.png", f"s{i % 2}/b{i}.png") for i in range(10)]
+    assert [p.name0 for p in select_pairs(pairs, every=3)] == ["s0/a0.png", "s1/a3.png", "s0/a6.png", "s1/a9.png"]
+    assert len(select_pairs(pairs, pair_filter=r"^s1/", every=2, max_pairs=2)) == 2
+    assert all(p.name0.startswith("s1/") for p in select_pairs(pairs, pair_filter="^s1/"))
+    for bad in (dict(every=0), dict(max_pairs=0), dict(pair_filter="(")):
+        with pytest.raises(InputError):
+            select_pairs(pairs, **bad)
+
+
+def _fake_record(name: str, err: tuple[float | None, float | None], fail: str | None = None) -> dict:
+    return {
+        "name0": name, "name1": name + "b", "num_matches": 10, "gt_inliers": 4, "time_frontend": 0.1,
+        "methods": {"magsac": {"err_R": err[0], "err_t": err[1], "num_inliers": 3, "time": 0.01,
+                               "precision": 1.0, "recall": 0.75, "f1": 6 / 7, "failure": fail}},
+    }
+
+
+def test_report_round_trip_with_failures(tmp_path: Path) -> None:
+    recs = [_fake_record("a", (1.0, 2.0)), _fake_record("b", (None, None), "too few"),
+            _fake_record("c", (0.5, 9.0)), _fake_record("d", (None, None), "x")]
+    settings = EvalSettings(methods=["magsac"])
+    rep = build_report(recs, settings, {"pairs_file": "p.txt"})
+    s = rep["methods"]["magsac"]
+    assert s["failures"] == 2 and s["num_pairs"] == 4
+    assert s["auc5"] == pytest.approx(pose_auc([2.0, 9.0, None, None])[0])
+    assert s["map20"] == pytest.approx(pose_map([2.0, 9.0, None, None])[3])
+    assert s["median_err_R"] == math.inf  # 2 of 4 failed: the median is a failure
+    path = tmp_path / "sub" / "r.json"
+    write_report(rep, path)
+    text = path.read_text()
+    assert "Infinity" not in text and "NaN" not in text  # strict JSON
+    back = load_report(path)
+    assert back["methods"]["magsac"] == s
+    assert summarize_method(back["pairs"], "magsac") == s  # the per-pair list reproduces the table
+    assert back["pairs"][1]["methods"]["magsac"]["err_R"] is None
+    assert not list(path.parent.glob(".*tmp"))  # atomic write left no temp file
+    with pytest.raises(InputError):
+        load_report(tmp_path / "missing.json")
+    (tmp_path / "bad.json").write_text("{\"version\": 99}")
+    with pytest.raises(InputError):
+        load_report(tmp_path / "bad.json")
+
+
+def test_run_eval_rejects_pairs_without_gt(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="no ground truth"):
+        run_eval([PairInfo("a.png", "b.png")], tmp_path, EvalSettings(methods=["magsac"]), progress=False)
+    with pytest.raises(InputError, match="no pairs"):
+        run_eval([], tmp_path, EvalSettings(methods=["magsac"]), progress=False)
+
+
+def test_distortion_is_read_from_the_folder(shared_data: Path) -> None:
+    fox = shared_data / "fox_pseudo_gt"
+    assert resolve_distortion(fox / "pairs_gt.txt", fox, None) == pytest.approx(
+        [0.0578421, -0.0805099, -0.000980296, 0.00015575])
+    kitti = shared_data / "kitti"
+    assert resolve_distortion(kitti / "pairs_gt.txt", kitti, None) is None
+    with pytest.raises(InputError):
+        resolve_distortion(kitti / "pairs_gt.txt", kitti, kitti / "nope.txt")
+
+
+def test_missing_image_is_a_recorded_failure(tmp_path: Path, shared_data: Path) -> None:
+    good = read_pairs(shared_data / "kitti" / "pairs_gt.txt")[0]
+    bad = PairInfo("missing0.png", good.name1, 0, 0, good.K0, good.K1, good.T_0to1)
+    # Symlink the kitti folder so one name resolves and the other does not.
+    (tmp_path / good.name1.split("/")[0]).symlink_to(shared_data / "kitti" / good.name1.split("/")[0])
+    recs = run_eval([bad, good], tmp_path, EvalSettings(methods=["ratio+magsac"]), progress=False)
+    assert len(recs) == 2
+    assert recs[0]["failure"] and recs[0]["methods"]["ratio+magsac"]["err_R"] is None
+    assert recs[1]["methods"]["ratio+magsac"]["err_R"] is not None
+    assert summarize_method(recs, "ratio+magsac")["failures"] == 1
+
+
+def test_classic_methods_on_real_pairs_and_workers_agree(shared_data: Path) -> None:
+    """Two KITTI pairs end to end: sane numbers, and 2 worker processes give the same records."""
+    root = shared_data / "kitti"
+    pairs = read_pairs(root / "pairs_gt.txt")[:2]
+    settings = EvalSettings(methods=list(CLASSIC_METHODS))
+    recs = run_eval(pairs, root, settings, workers=1, progress=False)
+    for r in recs:
+        assert r["num_matches"] > 500 and r["gt_inliers"] > 100
+        for m in ("magsac", "poselib", "ratio+magsac"):
+            row = r["methods"][m]
+            assert row["failure"] is None, row
+            assert row["err_R"] < 2.0 and row["err_t"] < 10.0, (m, row)
+            assert row["precision"] > 0.8 and 0.1 < row["recall"] <= 1.0
+    rep = build_report(recs, settings)
+    assert rep["methods"]["poselib"]["auc20"] > 0.5
+    recs2 = run_eval(pairs, root, settings, workers=2, progress=False)
+
+    def strip(rs):
+        return [{k: v for k, v in r.items() if k != "time_frontend"}
+                | {"methods": {m: {k: v for k, v in row.items() if k != "time"} for m, row in r["methods"].items()}}
+                for r in rs]
+
+    assert strip(recs2) == strip(recs)

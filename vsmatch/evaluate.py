@@ -19,10 +19,21 @@ The official evaluation inverted the cheirality mask (it let all but the best 10
 """
 from __future__ import annotations
 
+import json
 import math
+import os
+import re
+import tempfile
+import time
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from vsmatch.data.pairs import PairInfo, read_distortion_header, read_pairs
+from vsmatch.errors import InputError, VsmatchError
 
 AUC_THRESHOLDS: tuple[int, ...] = (5, 10, 20)
 MAP_THRESHOLDS: tuple[int, ...] = (5, 10, 15, 20)
@@ -109,3 +120,482 @@ def median_or_inf(values: Iterable[float | None]) -> float:
     """Median with failures as +inf (so more than half failures gives +inf, honestly)."""
     arr = _as_errors(values)
     return float(np.median(arr)) if len(arr) else math.inf
+
+
+# ============================================================================ the runner
+#
+# One pass per pair: features of both images (FeatureCache: each image once per process),
+# 1-NN matches once, the GT inlier mask once, then every method on the same matches through
+# pipeline.estimate_from_matches. Records are plain dicts so they go straight to JSON and
+# cross process boundaries unchanged.
+
+
+CLASSIC_METHODS: tuple[str, ...] = ("ransac", "magsac", "poselib", "ratio+magsac")
+NETWORK_METHODS: tuple[str, ...] = ("vsformer", "vsformer+ransac", "vsformer+poselib")
+REPORT_VERSION = 1
+
+
+def parse_methods(text: str) -> list[str]:
+    """Comma-separated method names -> list (order kept, duplicates removed); InputError if unknown."""
+    names = [m.strip() for m in text.split(",") if m.strip()]
+    if not names:
+        raise InputError("no method given")
+    from vsmatch.pipeline import METHODS  # the names estimate_from_matches accepts
+
+    names = [m.lower() for m in names]
+    unknown = [m for m in names if m not in METHODS]
+    if unknown:
+        raise InputError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHODS)}")
+    return list(dict.fromkeys(names))
+
+
+def needs_network(methods: Iterable[str]) -> bool:
+    return any(m.startswith("vsformer") for m in methods)
+
+
+def select_pairs(
+    pairs: list[PairInfo],
+    pair_filter: str | None = None,
+    every: int = 1,
+    max_pairs: int | None = None,
+) -> list[PairInfo]:
+    """Subset in this order: regex on ``"name0 name1"`` (re.search), every K-th, first N."""
+    if every < 1:
+        raise InputError(f"--every must be >= 1, got {every}")
+    if max_pairs is not None and max_pairs < 1:
+        raise InputError(f"--max-pairs must be >= 1, got {max_pairs}")
+    if pair_filter:
+        try:
+            rx = re.compile(pair_filter)
+        except re.error as exc:
+            raise InputError(f"bad --pair-filter regex {pair_filter!r}: {exc}") from None
+        pairs = [p for p in pairs if rx.search(f"{p.name0} {p.name1}")]
+    pairs = pairs[::every]
+    if max_pairs is not None:
+        pairs = pairs[:max_pairs]
+    return pairs
+
+
+@dataclass
+class EvalSettings:
+    """Everything that decides the numbers; stored in the report so a run can be repeated."""
+
+    methods: list[str]
+    weights: str = "default"
+    backend: str = "torch"
+    device: str = "cpu"
+    threshold: float = 1.0
+    dist: list[float] | None = None  # OpenCV distortion shared by all images of the folder
+    cache_dir: str | None = None  # FeatureCache's on-disk cache (None: in memory only)
+
+
+def _none_if_inf(x: float | None) -> float | None:
+    """JSON has no infinity: failures are written as null (and read back as inf)."""
+    if x is None or not math.isfinite(x):
+        return None
+    return float(x)
+
+
+class PairEvaluator:
+    """Runs every method on one pair; holds the feature cache and the pruner (one per process)."""
+
+    def __init__(self, root: str | Path, settings: EvalSettings) -> None:
+        from vsmatch.features import FeatureCache
+
+        self.root = Path(root)
+        self.settings = settings
+        self.cache = FeatureCache(settings.cache_dir)
+        self.dist = None if settings.dist is None else np.asarray(settings.dist, dtype=np.float64)
+        self.pruner = None
+        if needs_network(settings.methods):
+            from vsmatch.pipeline import default_pruner
+
+            # Loaded once per process (default_pruner memoises per configuration).
+            self.pruner = default_pruner(backend=settings.backend, weights=settings.weights,
+                                         device=settings.device)
+
+    def __call__(self, pair: PairInfo) -> dict[str, Any]:
+        from vsmatch.camera import Camera
+        from vsmatch.features import match_nn
+
+        if not pair.has_gt:
+            raise InputError(f"pair {pair.name0} {pair.name1} has no ground truth (K, T_0to1)")
+        if pair.rot0 or pair.rot1:
+            # SuperGlue's rot rotates image and K by 90-degree steps; none of our data uses it,
+            # and silently ignoring it would give wrong errors.
+            raise InputError(f"pair {pair.name0} {pair.name1}: rotated pairs (rot != 0) are not supported")
+        t0 = time.perf_counter()
+        f0 = self.cache.get(self.root / pair.name0)
+        f1 = self.cache.get(self.root / pair.name1)
+        matches = match_nn(f0.features, f1.features)
+        t_front = time.perf_counter() - t0
+        cam0 = Camera(pair.K0, self.dist, int(f0.image_size[0]), int(f0.image_size[1]))
+        cam1 = Camera(pair.K1, self.dist, int(f1.image_size[0]), int(f1.image_size[1]))
+        kpts0, kpts1 = f0.features.keypoints, f1.features.keypoints
+        gt_mask = gt_inlier_mask(kpts0, kpts1, matches.matches, cam0, cam1, pair.R, pair.t)
+        record: dict[str, Any] = {
+            "name0": pair.name0,
+            "name1": pair.name1,
+            "num_matches": int(len(matches.matches)),
+            "gt_inliers": int(np.count_nonzero(gt_mask)),
+            "time_frontend": t_front,
+            "methods": {},
+        }
+        for method in self.settings.methods:
+            record["methods"][method] = self._run_method(
+                method, kpts0, kpts1, matches, cam0, cam1, f0.model_image, f1.model_image, pair, gt_mask
+            )
+        return record
+
+    def _run_method(self, method, kpts0, kpts1, matches, cam0, cam1, img0, img1, pair, gt_mask) -> dict[str, Any]:
+        from vsmatch.geometry import rotation_error_deg, translation_error_deg
+        from vsmatch.pipeline import estimate_from_matches
+
+        out: dict[str, Any] = {"err_R": None, "err_t": None, "num_inliers": 0, "time": None,
+                               "precision": 0.0, "recall": 0.0, "f1": 0.0, "failure": None}
+        t0 = time.perf_counter()
+        try:
+            res = estimate_from_matches(
+                kpts0, kpts1, matches, cam0, cam1, img0, img1, method,
+                pruner=self.pruner if method.startswith("vsformer") else None,
+                threshold=self.settings.threshold,
+            )
+        except VsmatchError as exc:
+            # An expected failure (too few matches, degenerate geometry): infinite error.
+            out["time"] = time.perf_counter() - t0
+            out["failure"] = str(exc) or type(exc).__name__
+            return out
+        out["time"] = time.perf_counter() - t0
+        inliers = np.asarray(res.inliers, dtype=bool)
+        if inliers.shape == gt_mask.shape:
+            out["num_inliers"] = int(np.count_nonzero(inliers))
+            out["precision"], out["recall"], out["f1"] = precision_recall_f1(inliers, gt_mask)
+        if res.R is None or res.t is None:
+            out["failure"] = "no pose"
+            return out
+        out["err_R"] = float(rotation_error_deg(np.asarray(res.R), pair.R))
+        out["err_t"] = float(translation_error_deg(np.asarray(res.t).reshape(3), pair.t))
+        return out
+
+
+def gt_inlier_mask(
+    kpts0: np.ndarray, kpts1: np.ndarray, matches: np.ndarray, cam0, cam1, R: np.ndarray, t: np.ndarray
+) -> np.ndarray:
+    """Matches whose squared symmetric epipolar distance under the GT E is < 1e-4 (normalised).
+
+    Points are normalised (and undistorted when the cameras have distortion) by camera.py, the
+    same function the estimators see, so the label and the prediction use one geometry.
+    """
+    from vsmatch.camera import normalize_points
+    from vsmatch.geometry import epipolar_distance, essential_from_pose
+
+    matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
+    if len(matches) == 0:
+        return np.zeros(0, dtype=bool)
+    x0 = normalize_points(np.asarray(kpts0, np.float64)[matches[:, 0]], cam0)
+    x1 = normalize_points(np.asarray(kpts1, np.float64)[matches[:, 1]], cam1)
+    E = essential_from_pose(np.asarray(R, np.float64), np.asarray(t, np.float64))
+    d = epipolar_distance(x0, x1, E)
+    return d < GT_EPI_THRESHOLD
+
+
+def _failed_record(pair: PairInfo, methods: Sequence[str], reason: str) -> dict[str, Any]:
+    """A pair whose front end failed (unreadable image, ...): every method fails, none dropped."""
+    return {
+        "name0": pair.name0,
+        "name1": pair.name1,
+        "num_matches": 0,
+        "gt_inliers": 0,
+        "time_frontend": None,
+        "failure": reason,
+        "methods": {
+            m: {"err_R": None, "err_t": None, "num_inliers": 0, "time": None,
+                "precision": 0.0, "recall": 0.0, "f1": 0.0, "failure": reason}
+            for m in methods
+        },
+    }
+
+
+def evaluate_pair(evaluator: PairEvaluator, pair: PairInfo) -> dict[str, Any]:
+    """One pair's record; a VsmatchError in the front end becomes a recorded failure."""
+    try:
+        return evaluator(pair)
+    except VsmatchError as exc:
+        return _failed_record(pair, evaluator.settings.methods, str(exc) or type(exc).__name__)
+
+
+# ---------------------------------------------------------------------------- summaries
+
+
+def summarize_method(records: Sequence[dict[str, Any]], method: str) -> dict[str, Any]:
+    """The table row of one method from the per-pair records (also used after loading a JSON)."""
+    rows = [r["methods"][method] for r in records]
+    err_R = [row["err_R"] for row in rows]
+    err_t = [row["err_t"] for row in rows]
+    errs = pose_errors(err_R, err_t)
+    aucs = pose_auc(errs, AUC_THRESHOLDS)
+    maps = pose_map(errs, MAP_THRESHOLDS)
+    times = [row["time"] for row in rows if row["time"] is not None]
+    n = len(rows)
+    return {
+        "auc5": aucs[0],
+        "auc10": aucs[1],
+        "auc20": aucs[2],
+        "map5": maps[0],
+        "map10": maps[1],
+        "map15": maps[2],
+        "map20": maps[3],
+        "median_err_R": median_or_inf(err_R),
+        "median_err_t": median_or_inf(err_t),
+        "median_err_pose": float(np.median(errs)) if n else math.inf,
+        "failures": int(np.count_nonzero(~np.isfinite(errs))),
+        "precision": float(np.mean([row["precision"] for row in rows])) if n else 0.0,
+        "recall": float(np.mean([row["recall"] for row in rows])) if n else 0.0,
+        "f1": float(np.mean([row["f1"] for row in rows])) if n else 0.0,
+        "mean_inliers": float(np.mean([row["num_inliers"] for row in rows])) if n else 0.0,
+        "time_per_pair": float(np.median(times)) if times else None,
+        "num_pairs": n,
+    }
+
+
+def _validate_pairs(pairs: Sequence[PairInfo]) -> None:
+    """Errors that make the whole run meaningless are raised before any work starts."""
+    if not pairs:
+        raise InputError("no pairs to evaluate (empty file or the selection removed every pair)")
+    for p in pairs:
+        if not p.has_gt:
+            raise InputError(f"pair {p.name0} {p.name1} has no ground truth (K, T_0to1): cannot evaluate")
+        if p.rot0 or p.rot1:
+            raise InputError(f"pair {p.name0} {p.name1}: rotated pairs (rot != 0) are not supported")
+
+
+# ---------------------------------------------------------------------------- processes
+
+_WORKER: PairEvaluator | None = None
+
+
+def _worker_init(root: str, settings: EvalSettings, threads: int) -> None:
+    # Each worker builds its own cache and loads the model once; threads are split between the
+    # workers so N processes do not oversubscribe the cores.
+    global _WORKER
+    import cv2
+
+    cv2.setNumThreads(threads)
+    if needs_network(settings.methods):
+        import torch
+
+        torch.set_num_threads(threads)
+    _WORKER = PairEvaluator(root, settings)
+
+
+def _worker_run(item: tuple[int, PairInfo]) -> tuple[int, dict[str, Any]]:
+    idx, pair = item
+    assert _WORKER is not None, "worker not initialised"
+    return idx, evaluate_pair(_WORKER, pair)
+
+
+def run_eval(
+    pairs: Sequence[PairInfo],
+    root: str | Path,
+    settings: EvalSettings,
+    workers: int = 1,
+    progress: bool = True,
+    console=None,
+) -> list[dict[str, Any]]:
+    """Per-pair records in the order of ``pairs``.
+
+    ``workers > 1`` runs pairs in separate (spawned) processes, consecutive pairs in chunks so
+    each worker's image cache is reused; every estimator is deterministic for a given input, so
+    the records equal the single-process ones (times aside).
+    """
+    _validate_pairs(pairs)
+    if workers < 1:
+        raise InputError(f"--workers must be >= 1, got {workers}")
+    workers = min(workers, len(pairs))
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    bar = Progress(
+        TextColumn("[bold]eval[/]"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        TextColumn("eta"), TimeRemainingColumn(), console=console, disable=not progress, transient=False,
+    )
+    records: list[dict[str, Any] | None] = [None] * len(pairs)
+    with bar:
+        task = bar.add_task("eval", total=len(pairs))
+        if workers == 1:
+            evaluator = PairEvaluator(root, settings)
+            for i, pair in enumerate(pairs):
+                records[i] = evaluate_pair(evaluator, pair)
+                bar.advance(task)
+        else:
+            import multiprocessing as mp
+
+            threads = max(1, (os.cpu_count() or 1) // workers)
+            ctx = mp.get_context("spawn")  # fork after torch/OpenCV thread pools is unsafe
+            # Chunks of consecutive pairs share images; small enough to keep the bar moving.
+            chunk = max(1, min(8, len(pairs) // (workers * 4)))
+            with ctx.Pool(workers, initializer=_worker_init, initargs=(str(root), settings, threads)) as pool:
+                for idx, rec in pool.imap_unordered(_worker_run, list(enumerate(pairs)), chunksize=chunk):
+                    records[idx] = rec
+                    bar.advance(task)
+    return [r for r in records if r is not None]
+
+
+# ---------------------------------------------------------------------------- report
+
+
+def build_report(
+    records: Sequence[dict[str, Any]], settings: EvalSettings, meta: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The JSON document: settings, one summary per method, the per-pair records."""
+    front = [r["time_frontend"] for r in records if r.get("time_frontend") is not None]
+    return {
+        "version": REPORT_VERSION,
+        **(meta or {}),
+        "settings": {
+            "methods": list(settings.methods),
+            "weights": settings.weights if needs_network(settings.methods) else None,
+            "backend": settings.backend,
+            "threshold_px": settings.threshold,
+            "dist": settings.dist,
+            "gt_epi_threshold": GT_EPI_THRESHOLD,
+        },
+        "num_pairs": len(records),
+        "frontend_time_per_pair": float(np.median(front)) if front else None,
+        "methods": {m: summarize_method(records, m) for m in settings.methods},
+        "pairs": list(records),
+    }
+
+
+def _jsonable(obj: Any) -> Any:
+    """Floats that are inf/NaN become null (strict JSON); numpy scalars become Python ones."""
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        return _none_if_inf(float(obj))
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    return obj
+
+
+def write_report(report: dict[str, Any], path: str | Path) -> None:
+    """Write strict JSON atomically (temp file in the same folder, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(_jsonable(report), indent=1, allow_nan=False)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text + "\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+_INF_IF_NULL = ("median_err_R", "median_err_t", "median_err_pose")
+
+
+def load_report(path: str | Path) -> dict[str, Any]:
+    """Read a report back; null summary medians become inf (per-pair errors stay None = failure)."""
+    path = Path(path)
+    try:
+        report = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"report not found: {path}") from None
+    except (OSError, ValueError) as exc:
+        raise InputError(f"cannot read report {path}: {exc}") from None
+    if not isinstance(report, dict) or report.get("version") != REPORT_VERSION:
+        raise InputError(f"{path}: not a vsmatch eval report (version {REPORT_VERSION})")
+    for summary in report.get("methods", {}).values():
+        for key in _INF_IF_NULL:
+            if summary.get(key) is None:
+                summary[key] = math.inf
+    return report
+
+
+def render_table(report: dict[str, Any], title: str | None = None):
+    """The rich table: AUC and mAP in percent, errors in degrees, P/R/F in percent, time in s."""
+    from rich.table import Table
+
+    n = report["num_pairs"]
+    table = Table(title=title or f"{n} pairs", title_justify="left")
+    cols = ["method", "AUC@5", "AUC@10", "AUC@20", "mAP5", "mAP10", "mAP20",
+            "med eR°", "med et°", "fail", "P", "R", "F", "time/pair"]
+    for c in cols:
+        table.add_column(c, justify="left" if c == "method" else "right")
+
+    def pct(x: float) -> str:
+        return f"{100 * x:.1f}"
+
+    def deg(x: float | None) -> str:
+        return "inf" if x is None or not math.isfinite(x) else f"{x:.2f}"
+
+    for name, s in report["methods"].items():
+        table.add_row(
+            name, pct(s["auc5"]), pct(s["auc10"]), pct(s["auc20"]),
+            pct(s["map5"]), pct(s["map10"]), pct(s["map20"]),
+            deg(s["median_err_R"]), deg(s["median_err_t"]), f"{s['failures']}/{s['num_pairs']}",
+            pct(s["precision"]), pct(s["recall"]), pct(s["f1"]),
+            "-" if s["time_per_pair"] is None else f"{s['time_per_pair']:.3f}s",
+        )
+    return table
+
+
+def resolve_distortion(pairs_file: str | Path, root: str | Path, cameras: str | Path | None) -> list[float] | None:
+    """Distortion for every image: from ``--cameras`` if given, else the folder's cameras.txt header.
+
+    Our cameras.txt files note a folder-wide OpenCV distortion in a ``#`` header line (fox);
+    without it keypoints would be compared with the GT in the distorted image.
+    """
+    if cameras is not None:
+        cam_path = Path(cameras)
+        if not cam_path.is_file():
+            raise InputError(f"cameras file not found: {cam_path}")
+        candidates = [cam_path]
+    else:
+        candidates = [Path(root) / "cameras.txt", Path(pairs_file).parent / "cameras.txt"]
+    for c in candidates:
+        if c.is_file():
+            d = read_distortion_header(c)
+            return None if d is None else [float(v) for v in d]
+    return None
+
+
+def evaluate_file(
+    pairs_file: str | Path,
+    root: str | Path,
+    methods: Sequence[str],
+    *,
+    weights: str = "default",
+    backend: str = "torch",
+    threshold: float = 1.0,
+    cameras: str | Path | None = None,
+    pair_filter: str | None = None,
+    every: int = 1,
+    max_pairs: int | None = None,
+    workers: int = 1,
+    cache_dir: str | Path | None = None,
+    progress: bool = True,
+    console=None,
+) -> dict[str, Any]:
+    """Everything ``vsmatch eval`` does except printing: read, select, run, summarise."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError(f"--root is not a folder: {root}")
+    pairs = select_pairs(read_pairs(pairs_file), pair_filter, every, max_pairs)
+    settings = EvalSettings(
+        methods=list(methods), weights=weights, backend=backend, threshold=threshold,
+        dist=resolve_distortion(pairs_file, root, cameras),
+        cache_dir=None if cache_dir is None else str(cache_dir),
+    )
+    records = run_eval(pairs, root, settings, workers=workers, progress=progress, console=console)
+    meta = {
+        "pairs_file": str(pairs_file),
+        "root": str(root),
+        "selection": {"pair_filter": pair_filter, "every": every, "max_pairs": max_pairs},
+    }
+    return build_report(records, settings, meta)
