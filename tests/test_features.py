@@ -1,0 +1,230 @@
+"""Image loading policy, SIFT, exact NN matching, model input and the feature cache."""
+from __future__ import annotations
+
+import os
+import struct
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from vsmatch import features as F
+from vsmatch.errors import ImageError
+
+
+@pytest.fixture(scope="module")
+def pair_images(example_pair: Path):
+    return F.load_image(example_pair / "image0.png"), F.load_image(example_pair / "image1.png")
+
+
+@pytest.fixture(scope="module")
+def pair_features(pair_images):
+    return F.detect(pair_images[0]), F.detect(pair_images[1])
+
+
+def gradient_image(h: int = 40, w: int = 60) -> np.ndarray:
+    """RGB uint8 with distinct channels so that channel order mistakes show."""
+    y, x = np.mgrid[0:h, 0:w]
+    return np.stack([(x * 4) % 256, (y * 6) % 256, np.full_like(x, 200)], -1).astype(np.uint8)
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def test_colour_png_is_rgb(tmp_path: Path) -> None:
+    rgb = gradient_image()
+    cv2.imwrite(str(tmp_path / "c.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    out = F.load_image(tmp_path / "c.png")
+    assert out.dtype == np.uint8 and out.shape == (40, 60, 3)
+    assert np.array_equal(out, rgb)
+
+
+def test_grey_png_becomes_three_channels(tmp_path: Path) -> None:
+    g = gradient_image()[:, :, 0]
+    cv2.imwrite(str(tmp_path / "g.png"), g)
+    out = F.load_image(tmp_path / "g.png")
+    assert out.shape == (40, 60, 3)
+    assert all(np.array_equal(out[:, :, c], g) for c in range(3))
+
+
+def test_sixteen_bit_is_scaled_by_its_maximum(tmp_path: Path) -> None:
+    g = (np.arange(40 * 60).reshape(40, 60) % 4096).astype(np.uint16)  # 12-bit data in 16 bits
+    cv2.imwrite(str(tmp_path / "g16.png"), g)
+    out = F.load_image(tmp_path / "g16.png")
+    assert out.dtype == np.uint8
+    expect = np.clip(np.rint(g.astype(np.float64) * 255.0 / g.max()), 0, 255).astype(np.uint8)
+    assert np.array_equal(out[:, :, 0], expect)
+    assert out.max() == 255
+
+
+def test_rgba_alpha_is_dropped(tmp_path: Path) -> None:
+    rgb = gradient_image()
+    bgra = np.dstack([cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), np.full((40, 60), 7, np.uint8)])
+    cv2.imwrite(str(tmp_path / "a.png"), bgra)
+    assert np.array_equal(F.load_image(tmp_path / "a.png"), rgb)
+
+
+def _jpeg_with_orientation(img_bgr: np.ndarray, orientation: int) -> bytes:
+    """A JPEG with a minimal EXIF APP1 segment holding only the Orientation tag."""
+    ok, buf = cv2.imencode(".jpg", img_bgr, [cv2.IMWRITE_JPEG_QUALITY, 98])
+    assert ok
+    tiff = b"II*\x00" + struct.pack("<I", 8) + struct.pack("<H", 1)
+    tiff += struct.pack("<HHIHH", 0x0112, 3, 1, orientation, 0) + struct.pack("<I", 0)
+    payload = b"Exif\x00\x00" + tiff
+    app1 = b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload
+    data = buf.tobytes()
+    return data[:2] + app1 + data[2:]
+
+
+def test_exif_orientation_is_applied(tmp_path: Path) -> None:
+    img = np.zeros((20, 40, 3), np.uint8)
+    img[:, :20] = (0, 0, 255)  # left half red (BGR)
+    (tmp_path / "o.jpg").write_bytes(_jpeg_with_orientation(img, 6))  # 6: rotate 90° clockwise
+    out = F.load_image(tmp_path / "o.jpg")
+    assert out.shape == (40, 20, 3)  # portrait, as a viewer shows it
+    assert out[5, 10, 0] > 200 and out[35, 10, 0] < 60  # red now on top
+    (tmp_path / "n.jpg").write_bytes(_jpeg_with_orientation(img, 1))
+    assert F.load_image(tmp_path / "n.jpg").shape == (20, 40, 3)
+
+
+@pytest.mark.parametrize("content, match", [
+    (None, "not found"),
+    (b"", "empty"),
+    (b"this is not an image at all", "cannot decode"),
+    (b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR", "cannot decode"),  # truncated PNG
+])
+def test_bad_images(tmp_path: Path, content: bytes | None, match: str) -> None:
+    p = tmp_path / "x.png"
+    if content is not None:
+        p.write_bytes(content)
+    with pytest.raises(ImageError, match=match):
+        F.load_image(p)
+
+
+def test_directory_is_not_an_image(tmp_path: Path) -> None:
+    with pytest.raises(ImageError, match="not a file"):
+        F.load_image(tmp_path)
+
+
+# ----------------------------------------------------------------------------- SIFT
+
+
+def test_detect_caps_and_keeps_strongest(pair_images) -> None:
+    img = pair_images[0]
+    full = F.detect(img)
+    assert 0 < len(full) <= 2000
+    assert full.keypoints.dtype == np.float32 and full.descriptors.shape == (len(full), 128)
+    few = F.detect(img, num_features=50)
+    assert len(few) == 50
+    assert few.descriptors.shape == (50, 128)
+
+
+def test_detect_on_blank_image_is_empty() -> None:
+    f = F.detect(np.full((100, 100, 3), 128, np.uint8))
+    assert len(f) == 0 and f.descriptors.shape == (0, 128)
+    m = F.match_nn(f, f)
+    assert len(m) == 0
+
+
+# ----------------------------------------------------------------------------- matching
+
+
+def test_match_nn_equals_bfmatcher(pair_features) -> None:
+    f0, f1 = pair_features
+    m = F.match_nn(f0, f1)
+    assert m.matches.shape == (len(f0), 2) and m.matches.dtype == np.int64
+    assert np.array_equal(m.matches[:, 0], np.arange(len(f0)))
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(f0.descriptors, f1.descriptors, k=2)
+    nn = np.array([k[0].trainIdx for k in knn])
+    d1 = np.array([k[0].distance for k in knn])
+    d2 = np.array([k[1].distance for k in knn])
+    assert np.array_equal(m.matches[:, 1], nn)
+    assert np.allclose(m.distances, d1, rtol=1e-5, atol=1e-3)
+    assert np.allclose(m.ratios, d1 / d2, rtol=1e-4, atol=1e-5)
+    cross = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(f0.descriptors, f1.descriptors)
+    mutual = np.zeros(len(f0), bool)
+    mutual[[c.queryIdx for c in cross]] = True
+    assert np.array_equal(m.mutual, mutual)
+
+
+def test_match_nn_exact_for_non_integer_descriptors() -> None:
+    rng = np.random.default_rng(0)
+    d0 = rng.normal(size=(300, 128)).astype(np.float32)
+    d1 = rng.normal(size=(250, 128)).astype(np.float32)
+    m = F.match_nn(F.Features(np.zeros((300, 2), np.float32), d0),
+                   F.Features(np.zeros((250, 2), np.float32), d1))
+    d = ((d0[:, None, :].astype(np.float64) - d1[None].astype(np.float64)) ** 2).sum(-1)
+    assert np.array_equal(m.matches[:, 1], d.argmin(1))
+    s = np.sort(d, axis=1)
+    assert np.allclose(m.ratios, np.sqrt(s[:, 0] / s[:, 1]), rtol=1e-5)
+    assert np.array_equal(m.mutual, d.argmin(0)[d.argmin(1)] == np.arange(300))
+
+
+def test_match_nn_single_candidate_ratio() -> None:
+    f0 = F.Features(np.zeros((3, 2), np.float32), np.eye(3, 128, dtype=np.float32) * 10)
+    f1 = F.Features(np.zeros((1, 2), np.float32), np.ones((1, 128), np.float32))
+    m = F.match_nn(f0, f1)
+    assert np.array_equal(m.matches[:, 1], [0, 0, 0]) and np.all(m.ratios == 0)
+
+
+# ----------------------------------------------------------------------------- model input
+
+
+def test_model_image_is_official_resize(pair_images) -> None:
+    img = pair_images[0]
+    out = F.model_image(img)
+    assert out.shape == (3, 120, 160) and out.dtype == np.float32
+    ref = cv2.resize(img, (160, 120), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+    assert np.array_equal(out, ref.transpose(2, 0, 1))
+    assert out.max() > 1.5  # 0-255, not 0-1
+    same = np.full((120, 160, 3), 9, np.uint8)
+    assert np.array_equal(F.model_image(same), np.full((3, 120, 160), 9, np.float32))
+
+
+# ----------------------------------------------------------------------------- cache
+
+
+def test_feature_cache_memory_and_disk(tmp_path: Path, example_pair: Path) -> None:
+    src = tmp_path / "img.png"
+    src.write_bytes((example_pair / "image0.png").read_bytes())
+    cache = F.FeatureCache(tmp_path / "cache")
+    a = cache.get(src)
+    assert cache.misses == 1
+    assert cache.get(src) is a and cache.hits == 1
+    assert len(list((tmp_path / "cache").glob("*.npz"))) == 1
+    fresh = F.FeatureCache(tmp_path / "cache")
+    b = fresh.get(src)
+    assert fresh.misses == 0 and fresh.hits == 1
+    assert np.array_equal(a.features.keypoints, b.features.keypoints)
+    assert np.array_equal(a.features.descriptors, b.features.descriptors)
+    assert np.array_equal(a.model_image, b.model_image) and a.image_size == b.image_size == (640, 480)
+
+
+def test_feature_cache_sees_changed_files(tmp_path: Path, example_pair: Path) -> None:
+    src = tmp_path / "img.png"
+    src.write_bytes((example_pair / "image0.png").read_bytes())
+    cache = F.FeatureCache(tmp_path / "cache")
+    a = cache.get(src)
+    src.write_bytes((example_pair / "image1.png").read_bytes())
+    st = src.stat()
+    os.utime(src, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    b = cache.get(src)
+    assert cache.misses == 2
+    assert not np.array_equal(a.features.keypoints[:50], b.features.keypoints[:50])
+
+
+def test_feature_cache_recomputes_corrupt_entries(tmp_path: Path, example_pair: Path) -> None:
+    cache = F.FeatureCache(tmp_path / "cache")
+    a = cache.get(example_pair / "image0.png")
+    for f in (tmp_path / "cache").glob("*.npz"):
+        f.write_bytes(b"garbage")
+    fresh = F.FeatureCache(tmp_path / "cache")
+    b = fresh.get(example_pair / "image0.png")
+    assert fresh.misses == 1
+    assert np.array_equal(a.features.descriptors, b.features.descriptors)
+
+
+def test_feature_cache_missing_image(tmp_path: Path) -> None:
+    with pytest.raises(ImageError, match="not found"):
+        F.FeatureCache().get(tmp_path / "missing.jpg")
