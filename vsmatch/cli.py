@@ -178,5 +178,60 @@ def _print_result(res, errors: dict | None) -> None:
     console.print(times)
 
 
+@main.command("eval")
+@click.argument("pairs_file", type=click.Path(path_type=Path))
+@click.option("--root", required=True, type=click.Path(path_type=Path),
+              help="Folder the image names in PAIRS_FILE are relative to.")
+@click.option("--methods", default="ransac,magsac,poselib,ratio+magsac", show_default=True,
+              help="Comma-separated methods, all run on the same NN matches "
+                   "(also vsformer, vsformer+ransac, vsformer+poselib, ...).")
+@click.option("--weights", default="default", show_default=True,
+              help="Network weights for the vsformer methods.")
+@click.option("--backend", type=click.Choice(["torch", "onnx"]), default="torch", show_default=True)
+@click.option("--onnx", "onnx_file", type=click.Path(path_type=Path), default=None,
+              help="ONNX graph for --backend onnx.")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@click.option("--threshold", default=1.0, show_default=True, type=float,
+              help="Robust estimators' inlier threshold in pixels.")
+@click.option("--cameras", type=click.Path(path_type=Path), default=None,
+              help="cameras.txt whose '#' header notes the distortion (default: ROOT/cameras.txt).")
+@click.option("--pair-filter", default=None, help="Keep pairs whose 'name0 name1' matches this regex.")
+@click.option("--every", default=1, show_default=True, type=int, help="Take every K-th pair.")
+@click.option("--max-pairs", default=None, type=int, help="Stop after N pairs (after --every).")
+@click.option("--workers", default=1, show_default=True, type=int,
+              help="Processes (each loads the model once); results equal --workers 1.")
+@click.option("--cache-dir", type=click.Path(path_type=Path), default=None,
+              help="Keep SIFT features on disk between runs (.npz per image).")
+@click.option("--json", "json_out", type=click.Path(path_type=Path), default=None,
+              help="Write the report (summaries and per-pair errors) as JSON.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar and no table.")
+def eval_cmd(pairs_file: Path, root: Path, methods: str, weights: str, backend: str,
+             onnx_file: Path | None, device: str, threshold: float, cameras: Path | None,
+             pair_filter: str | None, every: int, max_pairs: int | None, workers: int,
+             cache_dir: Path | None, json_out: Path | None, quiet: bool) -> None:
+    """Evaluate methods on a pairs file with ground truth (AUC, mAP, errors, P/R/F, time)."""
+    from rich.console import Console
+
+    from vsmatch import evaluate as ev
+
+    method_list = ev.parse_methods(methods)
+    # Progress on stderr, the table on stdout; a log file gets the full-width table.
+    err_console = Console(stderr=True)
+    report = ev.evaluate_file(
+        pairs_file, root, method_list, weights=weights, backend=backend, device=device,
+        onnx=onnx_file, threshold=threshold, cameras=cameras, pair_filter=pair_filter,
+        every=every, max_pairs=max_pairs, workers=workers, cache_dir=cache_dir,
+        progress=not quiet, console=err_console,
+    )
+    if json_out is not None:
+        ev.write_report(report, json_out)
+    if not quiet:
+        out = Console()
+        if not out.is_terminal:
+            out = Console(width=160)
+        title = f"{pairs_file} ({report['num_pairs']} pairs)"
+        out.print(ev.render_table(report, title=title))
+
+
 if __name__ == "__main__":
     sys.exit(main())

@@ -184,6 +184,7 @@ class EvalSettings:
     weights: str = "default"
     backend: str = "torch"
     device: str = "cpu"
+    onnx: str | None = None  # ONNX graph for backend "onnx"
     threshold: float = 1.0
     dist: list[float] | None = None  # OpenCV distortion shared by all images of the folder
     cache_dir: str | None = None  # FeatureCache's on-disk cache (None: in memory only)
@@ -212,7 +213,7 @@ class PairEvaluator:
 
             # Loaded once per process (default_pruner memoises per configuration).
             self.pruner = default_pruner(backend=settings.backend, weights=settings.weights,
-                                         device=settings.device)
+                                         device=settings.device, onnx=settings.onnx)
 
     def __call__(self, pair: PairInfo) -> dict[str, Any]:
         from vsmatch.camera import Camera
@@ -454,7 +455,8 @@ def build_report(
         "settings": {
             "methods": list(settings.methods),
             "weights": settings.weights if needs_network(settings.methods) else None,
-            "backend": settings.backend,
+            "backend": settings.backend if needs_network(settings.methods) else None,
+            "onnx": settings.onnx if needs_network(settings.methods) else None,
             "threshold_px": settings.threshold,
             "dist": settings.dist,
             "gt_epi_threshold": GT_EPI_THRESHOLD,
@@ -519,12 +521,14 @@ def load_report(path: str | Path) -> dict[str, Any]:
 
 def render_table(report: dict[str, Any], title: str | None = None):
     """The rich table: AUC and mAP in percent, errors in degrees, P/R/F in percent, time in s."""
+    from rich import box
     from rich.table import Table
 
     n = report["num_pairs"]
-    table = Table(title=title or f"{n} pairs", title_justify="left")
+    table = Table(title=title or f"{n} pairs", title_justify="left", box=box.SIMPLE_HEAD)
+    # Short headers so the table fits 120 columns; the README explains each one.
     cols = ["method", "AUC@5", "AUC@10", "AUC@20", "mAP5", "mAP10", "mAP20",
-            "med eR°", "med et°", "fail", "P", "R", "F", "time/pair"]
+            "med eR°", "med et°", "fail", "P", "R", "F", "s/pair"]
     for c in cols:
         table.add_column(c, justify="left" if c == "method" else "right")
 
@@ -540,7 +544,7 @@ def render_table(report: dict[str, Any], title: str | None = None):
             pct(s["map5"]), pct(s["map10"]), pct(s["map20"]),
             deg(s["median_err_R"]), deg(s["median_err_t"]), f"{s['failures']}/{s['num_pairs']}",
             pct(s["precision"]), pct(s["recall"]), pct(s["f1"]),
-            "-" if s["time_per_pair"] is None else f"{s['time_per_pair']:.3f}s",
+            "-" if s["time_per_pair"] is None else f"{s['time_per_pair']:.3f}",
         )
     return table
 
@@ -572,6 +576,8 @@ def evaluate_file(
     *,
     weights: str = "default",
     backend: str = "torch",
+    device: str = "cpu",
+    onnx: str | Path | None = None,
     threshold: float = 1.0,
     cameras: str | Path | None = None,
     pair_filter: str | None = None,
@@ -586,9 +592,12 @@ def evaluate_file(
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"--root is not a folder: {root}")
+    if not (threshold > 0 and math.isfinite(threshold)):
+        raise InputError(f"--threshold must be a positive number of pixels, got {threshold}")
     pairs = select_pairs(read_pairs(pairs_file), pair_filter, every, max_pairs)
     settings = EvalSettings(
-        methods=list(methods), weights=weights, backend=backend, threshold=threshold,
+        methods=list(methods), weights=str(weights), backend=backend, device=device,
+        onnx=None if onnx is None else str(onnx), threshold=threshold,
         dist=resolve_distortion(pairs_file, root, cameras),
         cache_dir=None if cache_dir is None else str(cache_dir),
     )
