@@ -263,3 +263,39 @@ def test_classic_methods_on_real_pairs_and_workers_agree(shared_data: Path) -> N
                 for r in rs]
 
     assert strip(recs2) == strip(recs)
+
+
+class _ClassicPruner:
+    """A stand-in pruner with the runtime interface: E from OpenCV on the normalised matches,
+    scores from its epipolar distances. It exercises the vsformer plumbing (kept order, score
+    order, inliers per input match) without network weights."""
+
+    def __call__(self, xn, img0, img1):
+        import cv2
+
+        from vsmatch.geometry import epipolar_distance
+        from vsmatch.runtime import PrunerOutput
+
+        assert xn.dtype == np.float32 and xn.shape[1] == 4
+        assert img0.shape == (3, 120, 160) and img1.shape == (3, 120, 160)
+        x0, x1 = xn[:, :2].astype(np.float64), xn[:, 2:].astype(np.float64)
+        E, _ = cv2.findEssentialMat(x0, x1, np.eye(3), method=cv2.USAC_MAGSAC, threshold=1e-3)
+        E = E[:3]
+        epi = epipolar_distance(x0, x1, E)
+        scores = np.exp(-epi / 1e-5).astype(np.float32)
+        kept = np.argsort(-scores, kind="stable")[: len(xn) // 4]
+        return PrunerOutput(scores=scores, E=E, kept=kept.astype(np.int64), epi=epi)
+
+
+def test_network_methods_run_through_the_pruner(shared_data: Path) -> None:
+    root = shared_data / "kitti"
+    pairs = read_pairs(root / "pairs_gt.txt")[:1]
+    methods = ["vsformer", "vsformer+ransac", "vsformer+poselib"]
+    recs = run_eval(pairs, root, EvalSettings(methods=methods), pruner=_ClassicPruner(), progress=False)
+    for m in methods:
+        row = recs[0]["methods"][m]
+        assert row["failure"] is None, row
+        assert row["err_R"] < 2.0 and row["err_t"] < 10.0, (m, row)
+        assert 0 < row["num_inliers"] <= recs[0]["num_matches"] // (1 if m == "vsformer" else 4)
+    with pytest.raises(InputError):
+        run_eval(pairs, root, EvalSettings(methods=methods), pruner=_ClassicPruner(), workers=2)

@@ -200,15 +200,15 @@ def _none_if_inf(x: float | None) -> float | None:
 class PairEvaluator:
     """Runs every method on one pair; holds the feature cache and the pruner (one per process)."""
 
-    def __init__(self, root: str | Path, settings: EvalSettings) -> None:
+    def __init__(self, root: str | Path, settings: EvalSettings, pruner: Any = None) -> None:
         from vsmatch.features import FeatureCache
 
         self.root = Path(root)
         self.settings = settings
         self.cache = FeatureCache(settings.cache_dir)
         self.dist = None if settings.dist is None else np.asarray(settings.dist, dtype=np.float64)
-        self.pruner = None
-        if needs_network(settings.methods):
+        self.pruner = pruner  # a ready Pruner (any backend); else built from the settings
+        if self.pruner is None and needs_network(settings.methods):
             from vsmatch.pipeline import default_pruner
 
             # Loaded once per process (default_pruner memoises per configuration).
@@ -402,16 +402,20 @@ def run_eval(
     workers: int = 1,
     progress: bool = True,
     console=None,
+    pruner: Any = None,
 ) -> list[dict[str, Any]]:
     """Per-pair records in the order of ``pairs``.
 
     ``workers > 1`` runs pairs in separate (spawned) processes, consecutive pairs in chunks so
     each worker's image cache is reused; every estimator is deterministic for a given input, so
-    the records equal the single-process ones (times aside).
+    the records equal the single-process ones (times aside). ``pruner``: a ready Pruner object
+    for the vsformer methods, single process only (it is not sent to workers).
     """
     _validate_pairs(pairs)
     if workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
+    if pruner is not None and workers > 1:
+        raise InputError("a pruner object can only be used with workers=1")
     workers = min(workers, len(pairs))
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
@@ -423,7 +427,7 @@ def run_eval(
     with bar:
         task = bar.add_task("eval", total=len(pairs))
         if workers == 1:
-            evaluator = PairEvaluator(root, settings)
+            evaluator = PairEvaluator(root, settings, pruner=pruner)
             for i, pair in enumerate(pairs):
                 records[i] = evaluate_pair(evaluator, pair)
                 bar.advance(task)
