@@ -240,6 +240,7 @@ class PairEvaluator:
             "num_matches": int(len(matches.matches)),
             "gt_inliers": int(np.count_nonzero(gt_mask)),
             "time_frontend": t_front,
+            "failure": None,
             "methods": {},
         }
         for method in self.settings.methods:
@@ -258,7 +259,7 @@ class PairEvaluator:
         try:
             res = estimate_from_matches(
                 kpts0, kpts1, matches, cam0, cam1, img0, img1, method,
-                pruner=self.pruner if method.startswith("vsformer") else None,
+                pruner=self.pruner if needs_network([method]) else None,
                 threshold=self.settings.threshold,
             )
         except VsmatchError as exc:
@@ -268,9 +269,11 @@ class PairEvaluator:
             return out
         out["time"] = time.perf_counter() - t0
         inliers = np.asarray(res.inliers, dtype=bool)
-        if inliers.shape == gt_mask.shape:
-            out["num_inliers"] = int(np.count_nonzero(inliers))
-            out["precision"], out["recall"], out["f1"] = precision_recall_f1(inliers, gt_mask)
+        if inliers.shape != gt_mask.shape:
+            # The contract is one flag per input match; anything else is a pipeline bug.
+            raise RuntimeError(f"{method}: inlier mask has shape {inliers.shape}, expected {gt_mask.shape}")
+        out["num_inliers"] = int(np.count_nonzero(inliers))
+        out["precision"], out["recall"], out["f1"] = precision_recall_f1(inliers, gt_mask)
         if res.R is None or res.t is None:
             out["failure"] = "no pose"
             return out
