@@ -183,7 +183,11 @@ def _squared_distances(d0: np.ndarray, d1: np.ndarray) -> np.ndarray:
     dt = np.float32 if integral else np.float64
     a = d0.astype(dt, copy=False)
     b = d1.astype(dt, copy=False)
-    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
+    # In place on the BLAS product: the 2000×2000 temporaries otherwise cost as much as it.
+    d2 = a @ b.T
+    d2 *= -2.0
+    d2 += (b * b).sum(1)[None, :]
+    d2 += (a * a).sum(1)[:, None]
     np.maximum(d2, 0, out=d2)
     return d2
 
