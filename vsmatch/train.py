@@ -1,0 +1,559 @@
+"""Training loop for VSFormer: single process, or many through ``torchrun`` (DDP).
+
+Recipe (official unless stated, reference §1.3, §4, §5.5):
+
+* Adam, ``lr = 1e-3 * global_batch / 32`` (global batch = per-process batch x world size), no
+  weight decay, no schedule, no clipping.
+* Loss: :class:`vsmatch.model.loss.MatchLoss` (classification 1.0 + essential 0.5); the essential
+  term switches on after ``essential_warmup`` **real** optimiser steps (the official counter is
+  buggy, see the loss module); default warm-up: 20 % of the planned steps.
+* Batches: each pair subsampled without replacement to the batch's minimum N (official
+  ``collate_fn``), or to ``num_points`` when that is smaller (cheap steps on a CPU).
+* Validation every ``val_every`` steps on held-out caches with the network's own E (pose by
+  cheirality as ``cv2.recoverPose``, voting points y_hat < 3e-5 as the official AUC path),
+  error = max(rotation, translation direction), SuperGlue AUC@5/10/20 from
+  :mod:`vsmatch.evaluate`; the best mean AUC@5 over the validation sources is kept.
+
+Determinism and exact resume: the data order, the subsampling and everything random are
+functions of ``(seed, step, rank)``: pair ``p = step*B*W + rank*B + j`` of the global stream is
+``perm_e[p % L]`` with ``perm_e = default_rng([seed, e]).permutation(L)``, ``e = p // L``, and
+the subsampling of step s on rank r draws from ``default_rng([seed, s, r])``. The state file
+(``OUT/state.pt``: model, optimiser, step, best score, torch/numpy/python RNG states, config)
+is written atomically; ``--resume`` continues bit for bit (2+2 steps == 4 steps).
+
+Outputs in OUT: ``state.pt`` (resumable), ``best.safetensors`` (best validation, in the model's
+safetensors format), ``last.safetensors``, ``log.csv`` (one row per step), ``val.csv``.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import random
+import signal
+import subprocess
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import Tensor
+
+from vsmatch.data.cache import ConcatCache, PairCache
+from vsmatch.errors import InputError, VsmatchError
+from vsmatch.model.loss import LossConfig, MatchLoss
+
+__all__ = ["TrainConfig", "open_source", "DataStream", "collate", "train", "validate",
+           "save_weights", "load_state"]
+
+VAL_INLIER_TH = 3e-5  # official AUC-path inlier mask on y_hat (config.thr)
+LOG_FIELDS = ["step", "epoch", "wall_s", "ms_step", "lr", "n_points", "total", "cls",
+              "cls0", "cls1", "cls2", "cls3", "cls4", "ess", "ess_on", "skipped"]
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a run (saved in the state file and the weights metadata).
+
+    data: training sources, each a cache (.h5 from ``vsmatch dataset``) or an official dump,
+    optionally suffixed ``*K`` to repeat it K times per epoch; val: validation caches.
+    """
+
+    data: list[str]
+    out: str
+    val: list[str] = field(default_factory=list)
+    steps: int = 1000
+    batch: int = 4
+    num_points: int | None = None
+    lr: float | None = None  # None: the official rule 1e-3 * global_batch / 32
+    essential_warmup: int | None = None  # None: 20 % of steps
+    val_every: int = 250
+    val_pairs: int = 40  # per validation source (evenly spaced), 0 = all
+    save_every: int = 50
+    seed: int = 0
+    device: str = "cpu"
+    max_minutes: float | None = None
+    threads: int | None = None
+    log_every: int = 10
+    variant: str = "default"
+    image_root: str | None = None  # for official dumps' relative image paths
+
+    def resolved_lr(self, world: int) -> float:
+        return self.lr if self.lr is not None else 1e-3 * self.batch * world / 32
+
+    def resolved_warmup(self) -> int:
+        if self.essential_warmup is not None:
+            return int(self.essential_warmup)
+        return int(round(0.2 * self.steps))
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def open_source(spec: str, image_root: str | None = None):
+    """A training source from ``path`` (a vsmatch cache or an official VSFormer dump)."""
+    from vsmatch.data.official_dump import OfficialDump, is_official_dump
+
+    p = Path(spec)
+    if not p.is_file():
+        raise InputError(f"training data not found: {p}")
+    if is_official_dump(p):
+        return OfficialDump(p, image_root)
+    return PairCache.open(p)
+
+
+def _parse_spec(spec: str) -> tuple[str, int]:
+    path, _, rep = spec.partition("*")
+    try:
+        k = int(rep) if rep else 1
+    except ValueError:
+        raise InputError(f"bad repeat in data spec {spec!r} (use PATH*K)") from None
+    if k < 1:
+        raise InputError(f"repeat must be >= 1 in {spec!r}")
+    return path, k
+
+
+class DataStream:
+    """The deterministic stream of training pairs (see the module docstring)."""
+
+    def __init__(self, specs: Sequence[str], seed: int, image_root: str | None = None) -> None:
+        sources, reps = [], []
+        for s in specs:
+            path, k = _parse_spec(s)
+            sources.append(open_source(path, image_root))
+            reps.append(k)
+        self.data = ConcatCache(sources)  # type: ignore[arg-type]
+        # Index list with repeats: source i's pairs appear reps[i] times per epoch.
+        idx = []
+        for k, (start, src) in enumerate(zip(self.data.starts[:-1], sources)):
+            idx.extend([np.arange(start, start + len(src))] * reps[k])
+        self.index = np.concatenate(idx).astype(np.int64)
+        self.seed = int(seed)
+        self._perm: tuple[int, np.ndarray] | None = None
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _permutation(self, epoch: int) -> np.ndarray:
+        if self._perm is None or self._perm[0] != epoch:
+            self._perm = (epoch, np.random.default_rng([self.seed, epoch]).permutation(len(self)))
+        return self._perm[1]
+
+    def batch_indices(self, step: int, batch: int, rank: int = 0, world: int = 1) -> list[int]:
+        """Global pair indices of this rank's share of step ``step``."""
+        out = []
+        for j in range(batch):
+            p = (step * world + rank) * batch + j
+            e, k = divmod(p, len(self))
+            out.append(int(self.index[self._permutation(e)[k]]))
+        return out
+
+    def epoch_of(self, step: int, batch: int, world: int = 1) -> float:
+        return step * batch * world / len(self)
+
+
+def collate(items: Sequence[dict], num_points: int | None, rng: np.random.Generator) -> dict[str, Tensor]:
+    """Stack pairs into a batch: x (B,1,N,4), y (B,N), virt (B,400,4), img0/img1 (B,3,120,160).
+
+    N = the batch's minimum N (official collate_fn), capped at ``num_points``; a pair with more
+    points is subsampled without replacement (a batch of one at its own N is left untouched,
+    as in the official loader).
+    """
+    n_min = min(len(it["xs"]) for it in items)
+    n = n_min if num_points is None else min(n_min, int(num_points))
+    xs, ys = [], []
+    for it in items:
+        m = len(it["xs"])
+        if m > n:
+            sel = rng.choice(m, n, replace=False)
+            xs.append(it["xs"][sel])
+            ys.append(it["ys"][sel])
+        else:
+            xs.append(it["xs"])
+            ys.append(it["ys"])
+    return {
+        "x": torch.from_numpy(np.stack(xs).astype(np.float32)).unsqueeze(1),
+        "y": torch.from_numpy(np.stack(ys).astype(np.float32)),
+        "virt": torch.from_numpy(np.stack([it["virt"] for it in items]).astype(np.float32)),
+        "img0": torch.from_numpy(np.stack([it["img0"] for it in items]).astype(np.float32)),
+        "img1": torch.from_numpy(np.stack([it["img1"] for it in items]).astype(np.float32)),
+    }
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _even_subset(n: int, k: int) -> list[int]:
+    if k <= 0 or k >= n:
+        return list(range(n))
+    return sorted({int(round(v)) for v in np.linspace(0, n - 1, k)})
+
+
+@torch.no_grad()
+def validate(net: torch.nn.Module, caches: Sequence[PairCache], max_pairs: int = 40,
+             device: str = "cpu") -> dict[str, dict[str, float]]:
+    """AUC@5/10/20 (fractions) of the network's own E per validation cache.
+
+    Each pair at its full N, batch 1, eval mode. Pose: cheirality over the four candidates of
+    e_hat with the points y_hat < 3e-5 voting (the official AUC path); when fewer than 5 pass,
+    the 10 % lowest-y_hat points vote instead (an untrained network rarely reaches 3e-5, and a
+    pair with no vote would otherwise only say "failure"). Returns {name: {auc5, auc10, auc20,
+    pairs, median_err}} plus "mean": {auc5, auc10, auc20} averaged over the sources.
+    """
+    from vsmatch.errors import DegenerateGeometryError
+    from vsmatch.evaluate import pose_auc
+    from vsmatch.geometry import pose_error_deg, pose_from_essential
+
+    was_training = net.training
+    net.eval()
+    res: dict[str, dict[str, float]] = {}
+    try:
+        for cache in caches:
+            errs = []
+            for i in _even_subset(len(cache), max_pairs):
+                it = cache[i]
+                b = collate([it], None, np.random.default_rng(0))
+                out = net(b["x"].to(device), b["img0"].to(device), b["img1"].to(device))
+                E = out["e_hat"][0].double().cpu().numpy().reshape(3, 3)
+                yh = out["y_hat"][0].double().cpu().numpy()
+                x = it["xs"].astype(np.float64)
+                mask = yh < VAL_INLIER_TH
+                if mask.sum() < 5:
+                    k = max(5, len(yh) // 10)
+                    mask = np.zeros(len(yh), bool)
+                    mask[np.argsort(yh, kind="stable")[:k]] = True
+                try:
+                    R, t, _ = pose_from_essential(E, x[:, :2], x[:, 2:], mask)
+                    e = pose_error_deg(R, t, it["R"], it["t"])
+                except (DegenerateGeometryError, np.linalg.LinAlgError):
+                    e = float("inf")
+                errs.append(e if np.isfinite(e) else float("inf"))
+            a5, a10, a20 = pose_auc(errs)
+            name = Path(cache.path).stem
+            res[name] = {"auc5": a5, "auc10": a10, "auc20": a20, "pairs": float(len(errs)),
+                         "median_err": float(np.median(errs)) if errs else float("inf")}
+    finally:
+        net.train(was_training)
+    if res:
+        res["mean"] = {k: float(np.mean([v[k] for v in res.values()])) for k in ("auc5", "auc10", "auc20")}
+    return res
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def _git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, cwd=Path(__file__).parent, timeout=5).stdout.strip()
+    except Exception:  # noqa: BLE001 - metadata only
+        return ""
+
+
+def save_weights(net: torch.nn.Module, path: str | Path, extra: dict[str, Any] | None = None) -> Path:
+    """The network as vsmatch safetensors (same format as ``weights_tools convert``), atomic."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sd = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+    meta = {
+        "format": "vsmatch.vsformer",
+        "format_version": "1",
+        "variant": net.config.variant,
+        "config": net.config.to_json(),
+        "source": "trained with vsmatch train",
+        "commit": _git_commit(),
+        "num_parameters": str(sum(p.numel() for p in net.parameters())),
+    }
+    for k, v in (extra or {}).items():
+        meta[k] = v if isinstance(v, str) else json.dumps(v)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    save_file(sd, str(tmp), metadata=meta)
+    os.replace(tmp, path)
+    return path
+
+
+def _rng_state() -> dict[str, Any]:
+    np_state = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": {"key": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
+                  "has_gauss": int(np_state[3]), "cached": float(np_state[4])},
+        "python": [random.getstate()[0], list(random.getstate()[1]), random.getstate()[2]],
+    }
+
+
+def _set_rng_state(s: dict[str, Any]) -> None:
+    torch.set_rng_state(s["torch"])
+    n = s["numpy"]
+    np.random.set_state(("MT19937", n["key"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
+    p = s["python"]
+    random.setstate((p[0], tuple(p[1]), p[2]))
+
+
+def _atomic_torch_save(obj: Any, path: Path) -> None:
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_state(path: str | Path) -> dict[str, Any]:
+    """A training state file (plain tensors/dicts; ``torch.load(weights_only=True)``)."""
+    try:
+        return torch.load(Path(path), map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise InputError(f"training state not found: {path}") from None
+    except Exception as exc:  # noqa: BLE001 - a corrupt state is a user-facing error
+        raise InputError(f"cannot read training state {path}: {exc}".splitlines()[0]) from None
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+def _dist_info() -> tuple[int, int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    return rank, world, local
+
+
+def _append_csv(path: Path, fields: list[str], row: dict[str, Any]) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+def _truncate_csv(path: Path, max_step: int) -> None:
+    """Drop log rows past ``max_step`` (steps done after the last saved state, before a crash)."""
+    if not path.exists():
+        return
+    with path.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+        fields = rows[0].keys() if rows else None
+    if fields is None:
+        return
+    keep = [r for r in rows if int(float(r["step"])) <= max_step]
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(fields))
+        w.writeheader()
+        w.writerows(keep)
+    os.replace(tmp, path)
+
+
+def train(cfg: TrainConfig, resume: bool = False, console: Any = None) -> dict[str, Any]:
+    """Run (or resume) training; returns a summary dict (steps, best, timings).
+
+    Under ``torchrun`` (WORLD_SIZE > 1) every process runs this; the process group uses NCCL on
+    CUDA and gloo on the CPU, the model is wrapped in DistributedDataParallel
+    (find_unused_parameters=True, as the official script) and only rank 0 writes files.
+    """
+    from vsmatch.model import VSFormer, VSFormerConfig
+
+    rank, world, local = _dist_info()
+    distributed = world > 1
+    device = cfg.device
+    if device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise VsmatchError("--device cuda given but CUDA is not available")
+        device = f"cuda:{local}" if distributed and device == "cuda" else device
+        torch.cuda.set_device(torch.device(device))
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    if distributed and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    is_main = rank == 0
+    out = Path(cfg.out)
+    if is_main:
+        out.mkdir(parents=True, exist_ok=True)
+    state_path = out / "state.pt"
+
+    stream = DataStream(cfg.data, cfg.seed, cfg.image_root)
+    val_caches = [PairCache.open(v) for v in cfg.val]
+    for c in [*stream.data.caches]:
+        if len(c) == 0:
+            raise InputError(f"training source {c.path} is empty")
+
+    # Identical initial weights on every rank (DDP also broadcasts rank 0's at wrap time).
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    random.seed(cfg.seed)
+    vcfg = VSFormerConfig() if cfg.variant == "default" else VSFormerConfig.light()
+    net = VSFormer(vcfg).to(device)
+    net.train()
+    lr = cfg.resolved_lr(world)
+    opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=0.0)
+    warmup = cfg.resolved_warmup()
+    loss_fn = MatchLoss(LossConfig(essential_warmup=warmup))
+
+    step = 0
+    best = {"auc5": -1.0, "step": -1}
+    wall_before = 0.0
+    if resume and state_path.exists():
+        st = load_state(state_path)
+        net.load_state_dict(st["model"])
+        opt.load_state_dict(st["optimizer"])
+        step = int(st["step"])
+        best = {"auc5": float(st["best_auc5"]), "step": int(st["best_step"])}
+        wall_before = float(st.get("wall_s", 0.0))
+        _set_rng_state(st["rng"])
+        if is_main:
+            _truncate_csv(out / "log.csv", step)
+            _truncate_csv(out / "val.csv", step)
+    elif resume and is_main and console is not None:
+        console.print(f"no state in {out}; starting from scratch")
+    if is_main and not resume:
+        for f in ("log.csv", "val.csv"):
+            (out / f).unlink(missing_ok=True)
+
+    model: torch.nn.Module = net
+    if distributed:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        model = DDP(net, device_ids=[local] if device.startswith("cuda") else None,
+                    find_unused_parameters=True)
+
+    stop = {"flag": False}
+
+    def _on_signal(signum, frame):  # noqa: ARG001 - finish the step, save, exit cleanly
+        stop["flag"] = True
+
+    old_handlers = {}
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        try:
+            old_handlers[sig] = signal.signal(sig, _on_signal)
+        except ValueError:  # not the main thread (e.g. a test runner thread)
+            pass
+
+    def save_state() -> None:
+        if not is_main:
+            return
+        _atomic_torch_save({
+            "step": step,
+            "model": net.state_dict(),
+            "optimizer": opt.state_dict(),
+            "best_auc5": float(best["auc5"]),
+            "best_step": int(best["step"]),
+            "wall_s": wall_before + (time.time() - t_start),
+            "rng": _rng_state(),
+            "config": json.dumps(asdict(cfg)),
+        }, state_path)
+        save_weights(net, out / "last.safetensors", {"step": str(step), "train_config": asdict(cfg)})
+
+    def run_validation() -> None:
+        nonlocal best
+        if not val_caches:
+            return
+        if is_main:
+            res = validate(net, val_caches, cfg.val_pairs, device)
+            mean = res["mean"]["auc5"]
+            for name, r in res.items():
+                _append_csv(out / "val.csv", ["step", "source", "auc5", "auc10", "auc20", "pairs", "median_err"],
+                            {"step": step, "source": name, **r})
+            msg = " ".join(f"{k}={v['auc5']:.3f}" for k, v in res.items())
+            improved = mean > best["auc5"]
+            if improved:
+                best = {"auc5": mean, "step": step}
+                save_weights(net, out / "best.safetensors", {
+                    "step": str(step), "val_auc5_mean": f"{mean:.4f}",
+                    "val": {k: {kk: round(vv, 4) for kk, vv in v.items()} for k, v in res.items()},
+                    "train_config": asdict(cfg)})
+            _say(f"[val] step {step}: AUC@5 {msg}" + ("  (best)" if improved else ""))
+        if distributed:
+            dist.barrier()
+
+    def _say(msg: str) -> None:
+        if not is_main:
+            return
+        if console is not None:
+            console.print(msg)
+        else:
+            print(msg, flush=True)
+
+    t_start = time.time()
+    deadline = t_start + 60 * cfg.max_minutes if cfg.max_minutes else None
+    progress = None
+    task = None
+    if is_main and console is not None and console.is_terminal:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        progress = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
+                            TimeRemainingColumn(), TextColumn("{task.fields[info]}"), console=console)
+        progress.start()
+        task = progress.add_task("train", total=cfg.steps, completed=step, info="")
+    _say(f"training {cfg.variant} VSFormer: {len(stream)} pairs/epoch, batch {cfg.batch} x {world}, "
+         f"lr {lr:.3g}, essential loss from step {warmup}, steps {step} -> {cfg.steps}")
+    skipped_total = 0
+    try:
+        while step < cfg.steps:
+            t0 = time.time()
+            idx = stream.batch_indices(step, cfg.batch, rank, world)
+            items = [stream.data[i] for i in idx]
+            b = collate(items, cfg.num_points, np.random.default_rng([cfg.seed, step, rank]))
+            b = {k: v.to(device) for k, v in b.items()}
+            res = model(b["x"], b["img0"], b["img1"])
+            loss, terms = loss_fn(res, b["y"], b["virt"], step)
+            ok = torch.tensor([1.0 if math.isfinite(terms["total"]) else 0.0], device=device)
+            if distributed:
+                dist.all_reduce(ok, op=dist.ReduceOp.MIN)
+            skipped = 0
+            opt.zero_grad(set_to_none=True)
+            if ok.item() > 0:
+                loss.backward()
+                # A degenerate eigen-solve can give non-finite gradients; skip such a step on
+                # every rank (gradients are already all-reduced, so all ranks agree).
+                finite = all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
+                if finite:
+                    opt.step()
+                else:
+                    skipped = 1
+            else:
+                skipped = 1
+            skipped_total += skipped
+            step += 1
+            ms = 1000 * (time.time() - t0)
+            if is_main:
+                row = {"step": step, "epoch": f"{stream.epoch_of(step, cfg.batch, world):.4f}",
+                       "wall_s": f"{wall_before + time.time() - t_start:.1f}", "ms_step": f"{ms:.0f}",
+                       "lr": lr, "n_points": b["x"].shape[2], "skipped": skipped,
+                       **{k: f"{v:.6g}" for k, v in terms.items()}}
+                _append_csv(out / "log.csv", LOG_FIELDS, row)
+                info = f"loss {terms['total']:.3f} cls {terms['cls']:.3f} ess {terms['ess']:.4f}" \
+                       f"{'' if terms['ess_on'] else ' (off)'} {ms:.0f} ms/step"
+                if progress is not None:
+                    progress.update(task, completed=step, info=info)
+                elif step % cfg.log_every == 0 or step == 1:
+                    _say(f"step {step}/{cfg.steps} {info}")
+            if step % cfg.val_every == 0 or step == cfg.steps:
+                run_validation()
+            timeout = deadline is not None and time.time() > deadline
+            if distributed:
+                flag = torch.tensor([1.0 if (stop["flag"] or timeout) else 0.0], device=device)
+                dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+                halt = flag.item() > 0
+            else:
+                halt = stop["flag"] or timeout
+            if step % cfg.save_every == 0 or step == cfg.steps or halt:
+                save_state()
+            if halt:
+                _say(f"stopping at step {step} ({'time limit' if timeout else 'signal'}); state saved")
+                break
+    finally:
+        if progress is not None:
+            progress.stop()
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
+    if distributed:
+        dist.barrier()
+    return {"step": step, "best_auc5": best["auc5"], "best_step": best["step"],
+            "wall_s": wall_before + time.time() - t_start, "skipped": skipped_total,
+            "lr": lr, "essential_warmup": warmup}
