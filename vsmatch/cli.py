@@ -23,10 +23,14 @@ class VsmatchGroup(click.Group):
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
-        except VsmatchError as exc:
-            msg = " ".join(str(exc).split()) or type(exc).__name__
-            click.echo(f"error: {msg}", err=True)
-            ctx.exit(exc.exit_code)
+        except Exception as exc:  # noqa: BLE001 - errors.as_known decides what is expected
+            from vsmatch.errors import as_known, one_line
+
+            known = as_known(exc)
+            if known is None:
+                raise  # a bug: keep the traceback
+            click.echo(f"error: {one_line(known)}", err=True)
+            ctx.exit(known.exit_code)
 
 
 @click.group(cls=VsmatchGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -231,6 +235,122 @@ def eval_cmd(pairs_file: Path, root: Path, methods: str, weights: str, backend: 
             out = Console(width=160)
         title = f"{pairs_file} ({report['num_pairs']} pairs)"
         out.print(ev.render_table(report, title=title))
+
+
+@main.group("dataset")
+def dataset() -> None:
+    """Build training caches (real pairs with ground truth, synthetic scenes)."""
+
+
+def _progress_printer(label: str):
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    state = {"last": -1}
+
+    def cb(i: int, n: int) -> None:
+        pct = int(100 * i / max(n, 1))
+        if pct // 10 != state["last"] // 10 or i == n:
+            state["last"] = pct
+            console.print(f"{label}: {i}/{n}")
+
+    return cb
+
+
+@dataset.command("build")
+@click.argument("pairs_file", type=click.Path(path_type=Path))
+@click.option("--root", required=True, type=click.Path(path_type=Path),
+              help="Folder the image names in PAIRS_FILE are relative to.")
+@click.option("--out", "out_file", required=True, type=click.Path(path_type=Path),
+              help="Cache file to write (.h5).")
+@click.option("--cameras", type=click.Path(path_type=Path), default=None,
+              help="cameras.txt whose '#' header notes the distortion (default: ROOT/cameras.txt).")
+@click.option("--include", default=None, help="Keep pairs whose BOTH names match this regex.")
+@click.option("--exclude", default=None, help="Drop pairs where EITHER name matches this regex.")
+@click.option("--cache-dir", type=click.Path(path_type=Path), default=None,
+              help="Keep SIFT features on disk between runs (.npz per image).")
+def dataset_build(pairs_file: Path, root: Path, out_file: Path, cameras: Path | None,
+                  include: str | None, exclude: str | None, cache_dir: Path | None) -> None:
+    """Turn a SuperGlue-format pairs file with ground truth into a training cache."""
+    from vsmatch.data.build import build_real
+
+    path, n, skipped = build_real(pairs_file, root, out_file, cameras, include, exclude,
+                                  cache_dir, progress=_progress_printer(str(out_file)))
+    for s in skipped:
+        click.echo(f"skipped {s}", err=True)
+    click.echo(f"wrote {path}: {n} pairs ({len(skipped)} skipped)")
+
+
+@dataset.command("synth")
+@click.option("--out", "out_file", required=True, type=click.Path(path_type=Path))
+@click.option("--pairs", "num_pairs", default=1000, show_default=True, type=int)
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--workers", default=1, show_default=True, type=int,
+              help="Processes; the result does not depend on it.")
+def dataset_synth(out_file: Path, num_pairs: int, seed: int, workers: int) -> None:
+    """Render synthetic multi-plane pairs (exact ground truth) into a training cache."""
+    from vsmatch.data.build import build_synth
+
+    path, n = build_synth(out_file, num_pairs, seed, workers, progress=_progress_printer(str(out_file)))
+    click.echo(f"wrote {path}: {n} pairs")
+
+
+@dataset.command("build-shared")
+@click.option("--data-root", default="../shared/data", show_default=True, type=click.Path(path_type=Path))
+@click.option("--out-dir", default="cache", show_default=True, type=click.Path(path_type=Path))
+@click.option("--cache-dir", type=click.Path(path_type=Path), default=None)
+def dataset_build_shared(data_root: Path, out_dir: Path, cache_dir: Path | None) -> None:
+    """Build the documented train/val split of ../shared/data (vsmatch/data/split.py)."""
+    from vsmatch.data.build import build_real
+    from vsmatch.data.split import SHARED_SPLIT
+
+    for r in SHARED_SPLIT:
+        src = data_root / r.source
+        path, n, skipped = build_real(src / "pairs_gt.txt", src, out_dir / r.cache_name,
+                                      include=r.include, exclude=r.exclude, feature_cache=cache_dir)
+        click.echo(f"wrote {path}: {n} pairs ({r.side}; {len(skipped)} skipped)")
+
+
+@main.command("train")
+@click.option("--data", required=True,
+              help="Comma-separated training caches or official dumps; PATH*K repeats one K times.")
+@click.option("--val", default="", help="Comma-separated validation caches (AUC@5 picks the best).")
+@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path))
+@click.option("--resume", is_flag=True, help="Continue from OUT/state.pt (exactly).")
+@click.option("--steps", default=1000, show_default=True, type=int, help="Total optimiser steps.")
+@click.option("--batch", default=4, show_default=True, type=int, help="Pairs per step per process.")
+@click.option("--num-points", default=None, type=int, help="Subsample each pair to at most N.")
+@click.option("--lr", default=None, type=float, help="Default: 1e-3 * global batch / 32 (official).")
+@click.option("--essential-warmup", default=None, type=int,
+              help="Real steps before the essential loss is on (default: 20%% of --steps).")
+@click.option("--val-every", default=250, show_default=True, type=int)
+@click.option("--val-pairs", default=40, show_default=True, type=int, help="Per source; 0 = all.")
+@click.option("--save-every", default=50, show_default=True, type=int)
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:K.")
+@click.option("--max-minutes", default=None, type=float, help="Save and stop after M minutes.")
+@click.option("--threads", default=None, type=int, help="torch CPU threads.")
+@click.option("--variant", type=click.Choice(["default", "light"]), default="default", show_default=True)
+@click.option("--image-root", default=None, help="Root of official dumps' relative image paths.")
+def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batch: int,
+              num_points: int | None, lr: float | None, essential_warmup: int | None,
+              val_every: int, val_pairs: int, save_every: int, seed: int, device: str,
+              max_minutes: float | None, threads: int | None, variant: str,
+              image_root: str | None) -> None:
+    """Train VSFormer (single process, or under torchrun for DDP)."""
+    from rich.console import Console
+
+    from vsmatch.train import TrainConfig, train
+
+    cfg = TrainConfig(
+        data=[d for d in data.split(",") if d], val=[v for v in val.split(",") if v],
+        out=str(out_dir), steps=steps, batch=batch, num_points=num_points, lr=lr,
+        essential_warmup=essential_warmup, val_every=val_every, val_pairs=val_pairs,
+        save_every=save_every, seed=seed, device=device, max_minutes=max_minutes,
+        threads=threads, variant=variant, image_root=image_root,
+    )
+    summary = train(cfg, resume=resume, console=Console(stderr=True))
+    click.echo(json.dumps(summary))
 
 
 if __name__ == "__main__":
