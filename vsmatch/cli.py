@@ -14,6 +14,7 @@ from pathlib import Path
 import click
 import numpy as np
 
+from vsmatch import __version__
 from vsmatch.errors import InputError, VsmatchError
 
 
@@ -34,7 +35,7 @@ class VsmatchGroup(click.Group):
 
 
 @click.group(cls=VsmatchGroup, context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(package_name="vsmatch", message="%(prog)s %(version)s")
+@click.version_option(version=__version__, prog_name="vsmatch", message="%(prog)s %(version)s")
 def main() -> None:
     """vsmatch: relative pose of two calibrated views (SIFT -> VSFormer -> E -> R, t)."""
 
