@@ -43,21 +43,100 @@ def eight_point_design(x: Tensor) -> Tensor:
     return torch.stack([x2 * x1, x2 * y1, x2, y2 * x1, y2 * y1, y2, x1, y1, ones], dim=-1)
 
 
-def weighted_eight_point(x: Tensor, logits: Tensor) -> Tensor:
+def weighted_eight_point(x: Tensor, logits: Tensor, solver: str = "eigh") -> Tensor:
     """Weighted eight-point solve of the official VSFormer/OANet (reference §2.7).
 
     x: (B, N, 4) normalised correspondences; logits: (B, 2, N), channel 0 the inlier logit,
     channel 1 the log-weight.  Weights w = sigmoid(l0) * exp(l1), normalised by sum + 1e-5.
     Returns e_hat (B, 9): the unit eigenvector of the smallest eigenvalue of X^T diag(w) X
     (upper triangle, as torch.symeig's default; sign arbitrary), with no rank-2 projection.
+    solver: "eigh" (LAPACK, the inference path) or "jacobi" (:func:`smallest_eigenvector_jacobi`,
+    plain tensor ops: ``torch.linalg.eigh`` has no ONNX operator, so exported graphs use it).
     """
     w = torch.sigmoid(logits[:, 0]) * torch.exp(logits[:, 1])
     w = w / (w.sum(dim=-1, keepdim=True) + 1e-5)
     X = eight_point_design(x)
     XwX = X.transpose(1, 2) @ (w.unsqueeze(-1) * X)
-    _, v = torch.linalg.eigh(XwX, UPLO="U")
-    e = v[:, :, 0]
+    if solver == "jacobi":
+        e = smallest_eigenvector_jacobi(XwX)
+    elif solver == "eigh":
+        _, v = torch.linalg.eigh(XwX, UPLO="U")
+        e = v[:, :, 0]
+    else:
+        raise ValueError(f"unknown eigen solver {solver!r} (expected 'eigh' or 'jacobi')")
     return e / e.norm(dim=1, keepdim=True)
+
+
+JACOBI_SWEEPS = 10
+
+
+def _jacobi_rounds(n: int) -> list[list[tuple[int, int]]]:
+    """Round-robin (chess tournament) schedule: n - 1 (n even) or n (n odd) rounds of disjoint
+    index pairs that together visit every pair (p < q) once -- one cyclic Jacobi sweep whose
+    rotations within a round commute, so each round is one matrix product."""
+    m = n + n % 2  # odd n: a dummy index m - 1 sits out one pair per round
+    order = list(range(m))
+    rounds = []
+    for _ in range(m - 1):
+        pairs = [(order[i], order[m - 1 - i]) for i in range(m // 2)]
+        rounds.append([(min(a, b), max(a, b)) for a, b in pairs if a < n and b < n])
+        order = [order[0], order[-1], *order[1:-1]]
+    return rounds
+
+
+def smallest_eigenvector_jacobi(A: Tensor, sweeps: int = JACOBI_SWEEPS) -> Tensor:
+    """Eigenvector of the smallest eigenvalue of symmetric (B, n, n) matrices -> (B, n).
+
+    Fixed-count cyclic Jacobi in float64, written with matmul / gather / elementwise ops only,
+    so it exports to ONNX without custom operators and with a static graph.  The matrix is
+    read from its upper triangle (as ``eigh(UPLO="U")``: a float32 X^T W X is not exactly
+    symmetric).  Each round applies the plane rotations of disjoint pairs at once as
+    A <- J^T A J, V <- V J.  On 9 x 9 eight-point systems, 5 sweeps already agree with float64
+    ``eigh`` to ~1e-13 (quadratic convergence); ``sweeps`` = 10 leaves a wide margin.
+    Returned in A's dtype, unit norm, sign arbitrary.
+    """
+    dtype = A.dtype
+    B, n, _ = A.shape
+    a = A.to(torch.float64)
+    upper = torch.ones(n, n, dtype=torch.float64, device=A.device).triu()
+    strict = torch.ones(n, n, dtype=torch.float64, device=A.device).triu(1)
+    a = a * upper + (a * strict).transpose(1, 2)
+    v = torch.eye(n, dtype=torch.float64, device=A.device).expand(B, n, n)
+    consts = []
+    for pairs in _jacobi_rounds(n):
+        k = len(pairs)
+        p = [i for i, _ in pairs]
+        q = [j for _, j in pairs]
+        base = torch.eye(n, dtype=torch.float64)
+        cmask = torch.zeros(k, n, n, dtype=torch.float64)
+        smask = torch.zeros(k, n, n, dtype=torch.float64)
+        for r, (i, j) in enumerate(pairs):
+            base[i, i] = base[j, j] = 0.0
+            cmask[r, i, i] = cmask[r, j, j] = 1.0
+            smask[r, i, j], smask[r, j, i] = 1.0, -1.0
+        flat = lambda rows, cols: torch.tensor([r * n + c for r, c in zip(rows, cols)], device=A.device)
+        consts.append((flat(p, p), flat(q, q), flat(p, q), base.to(A.device),
+                       cmask.reshape(k, n * n).to(A.device), smask.reshape(k, n * n).to(A.device)))
+    for _ in range(sweeps):
+        for ipp, iqq, ipq, base, cmask, smask in consts:
+            af = a.reshape(B, n * n)
+            app, aqq, apq = af[:, ipp], af[:, iqq], af[:, ipq]  # (B, k) each
+            d = aqq - app
+            # tan(theta) that zeroes a_pq, t = sgn(d) 2 a_pq / (|d| + sqrt(d^2 + 4 a_pq^2)),
+            # the small root (|theta| <= pi/4) written without dividing by a_pq.
+            sgn = torch.where(d < 0, -1.0, 1.0).to(torch.float64)
+            den = d.abs() + torch.sqrt(d * d + 4.0 * apq * apq)
+            safe = torch.where(den > 0, den, torch.ones_like(den))
+            t = torch.where(den > 0, 2.0 * sgn * apq / safe, torch.zeros_like(den))
+            c = torch.rsqrt(1.0 + t * t)
+            s = t * c
+            J = base + (c @ cmask + s @ smask).reshape(B, n, n)
+            a = J.transpose(1, 2) @ a @ J
+            v = v @ J
+    lam = torch.diagonal(a, dim1=1, dim2=2)  # (B, n)
+    i = lam.argmin(dim=1)  # (B,)
+    e = torch.gather(v, 2, i.view(B, 1, 1).expand(B, n, 1)).squeeze(2)
+    return e.to(dtype)
 
 
 def symmetric_epipolar_distance(x1: Tensor, x2: Tensor, E: Tensor) -> Tensor:

@@ -122,6 +122,10 @@ class VSFormer(FastModule):
         ``vsfusion_out`` (B, N1, C), ``emb_it2`` (B, N1, C).
     """
 
+    #: eigen-solver of the weighted eight-point: "eigh" (LAPACK, inference) or "jacobi"
+    #: (in-graph cyclic Jacobi, what ONNX export uses; ``geometry.smallest_eigenvector_jacobi``).
+    eigen_solver: str = "eigh"
+
     def __init__(self, config: VSFormerConfig | None = None) -> None:
         super().__init__()
         cfg = config or VSFormerConfig()
@@ -224,7 +228,7 @@ class VSFormer(FastModule):
         idx2_orig = torch.gather(idx1, 1, idx2)
         x2 = gather_points(x1, idx2)  # (B, N2, 4)
         w2 = r2["w2"]  # (B, 2, N2)
-        e_hat = weighted_eight_point(x2, w2)
+        e_hat = weighted_eight_point(x2, w2, solver=self.eigen_solver)
         with torch.no_grad():
             y_hat = symmetric_epipolar_distance(x[..., :2], x[..., 2:], e_hat.detach())
 
