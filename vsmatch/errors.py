@@ -46,3 +46,37 @@ class TooFewMatchesError(EstimationError):
 
 class DegenerateGeometryError(EstimationError):
     """No baseline (identical images), all points on a line, or no solution passes cheirality."""
+
+
+class PartialFailure(VsmatchError):
+    """A batch run finished, but some of its pairs failed (each reason is in its summary)."""
+
+    exit_code = 4
+
+
+class FileSystemError(VsmatchError):
+    """The operating system refused a read or write (disk full, permission denied, ...)."""
+
+    exit_code = 2
+
+
+def one_line(exc: BaseException) -> str:
+    """The message of ``exc`` on one line (whitespace collapsed); its class name when empty."""
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def as_known(exc: BaseException) -> VsmatchError | None:
+    """The VsmatchError that ``exc`` stands for, or None when it is a bug.
+
+    The single place that decides which failures are expected: every command (through the CLI's
+    one handler) and every batch/eval failure record go through it. Besides VsmatchError, an
+    OSError that carries an errno (ENOSPC, EACCES, EROFS, ...) is the environment refusing a
+    file operation, which the user fixes, so it is reported as one line too.
+    """
+    if isinstance(exc, VsmatchError):
+        return exc
+    if isinstance(exc, OSError) and exc.errno is not None:
+        what = exc.strerror or one_line(exc)
+        where = f": {exc.filename}" if exc.filename else ""
+        return FileSystemError(f"{what}{where}")
+    return None

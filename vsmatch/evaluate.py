@@ -435,13 +435,14 @@ def run_eval(
                 records[i] = evaluate_pair(evaluator, pair)
                 bar.advance(task)
         else:
-            import multiprocessing as mp
+            # The shared worker machinery (spawned processes, threads split, an initializer
+            # that fails -- e.g. missing weights -- raised here instead of respawning forever).
+            from vsmatch.parallel import WorkerPool, threads_per_worker
 
-            threads = max(1, (os.cpu_count() or 1) // workers)
-            ctx = mp.get_context("spawn")  # fork after torch/OpenCV thread pools is unsafe
+            threads = threads_per_worker(workers)
             # Chunks of consecutive pairs share images; small enough to keep the bar moving.
             chunk = max(1, min(8, len(pairs) // (workers * 4)))
-            with ctx.Pool(workers, initializer=_worker_init, initargs=(str(root), settings, threads)) as pool:
+            with WorkerPool(workers, _worker_init, (str(root), settings, threads)) as pool:
                 for idx, rec in pool.imap_unordered(_worker_run, list(enumerate(pairs)), chunksize=chunk):
                     records[idx] = rec
                     bar.advance(task)

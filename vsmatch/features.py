@@ -131,12 +131,54 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
         raise ImageError(f"image is not readable (permission denied): {p}")
     if p.stat().st_size == 0:
         raise ImageError(f"image file is empty: {p}")
+    if _is_truncated_jpeg(p):
+        # libjpeg decodes such a file with a warning and paints the missing rows grey, which
+        # would silently give keypoints on part of an image.
+        raise ImageError(f"truncated JPEG (no end-of-image marker after its scan data): {p}")
     # IMREAD_COLOR | IMREAD_ANYDEPTH: 3 channels, 16-bit kept, EXIF orientation applied
     # (OpenCV skips the orientation only for IMREAD_UNCHANGED / IMREAD_IGNORE_ORIENTATION).
     img = cv2.imread(str(p), cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
     if img is None or img.size == 0:
         raise ImageError(f"cannot decode image (not an image, truncated or unsupported): {p}")
     return to_rgb_uint8(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+
+
+def _is_truncated_jpeg(p: Path) -> bool:
+    """True for a JPEG file whose main image stops before its end-of-image (EOI) marker.
+
+    The marker segments are walked up to the first start-of-scan (SOS), so that an EXIF
+    thumbnail (a whole JPEG inside APP1) cannot stand in for the main image; after it an EOI
+    (FF D9) must follow: entropy-coded data never contains FF D9 (an FF data byte is stuffed as
+    FF 00, restart markers are FF D0-D7). Anything this walk does not understand is left to the
+    decoder (False), so a valid file is never rejected here.
+    """
+    try:
+        with open(p, "rb") as fh:
+            data = fh.read()
+    except OSError:
+        return False  # load_image's own checks and cv2.imread report it
+    if data[:2] != b"\xff\xd8":
+        return False  # not a JPEG
+    i, n = 2, len(data)
+    while i + 1 < n:
+        if data[i] != 0xFF:
+            return False  # not a segment boundary: let the decoder judge
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            i += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+            i += 2
+            continue
+        if marker == 0xD9:
+            return False  # EOI before any scan: the decoder reports "no image"
+        if i + 4 > n:
+            return True  # the file ends inside a marker segment header
+        length = int.from_bytes(data[i + 2:i + 4], "big")
+        if marker == 0xDA:
+            return data.find(b"\xff\xd9", i + 2 + length) < 0
+        i += 2 + length
+    return True  # the file ends before the first scan
 
 
 # ----------------------------------------------------------------------------- SIFT

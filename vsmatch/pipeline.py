@@ -229,6 +229,16 @@ def estimate_from_matches(
     M = len(mi)
     if M < MIN_MATCHES:
         raise TooFewMatchesError(f"only {M} matches; at least {MIN_MATCHES} are needed")
+    # M nearest-neighbour matches that land on fewer than 8 distinct keypoints (a tiny or nearly
+    # blank image) constrain E no more than those few points do; an estimator would still
+    # "succeed" on them with a meaningless pose.
+    for which in (0, 1):
+        distinct = len(np.unique(mi[:, which]))
+        if distinct < MIN_MATCHES:
+            raise TooFewMatchesError(
+                f"the {M} matches use only {distinct} distinct keypoints of image {which}; "
+                f"at least {MIN_MATCHES} are needed"
+            )
     k0 = np.asarray(kpts0, np.float32).reshape(-1, 2)
     k1 = np.asarray(kpts1, np.float32).reshape(-1, 2)
     p0 = k0[mi[:, 0]].astype(np.float64)
