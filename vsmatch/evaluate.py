@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from vsmatch.data.pairs import PairInfo, read_distortion_header, read_pairs
-from vsmatch.errors import InputError, VsmatchError
+from vsmatch.errors import InputError, as_known, one_line
 
 AUC_THRESHOLDS: tuple[int, ...] = (5, 10, 20)
 MAP_THRESHOLDS: tuple[int, ...] = (5, 10, 15, 20)
@@ -262,10 +262,13 @@ class PairEvaluator:
                 pruner=self.pruner if needs_network([method]) else None,
                 threshold=self.settings.threshold,
             )
-        except VsmatchError as exc:
+        except Exception as exc:  # noqa: BLE001 - as_known decides; bugs are re-raised
+            known = as_known(exc)
+            if known is None:
+                raise
             # An expected failure (too few matches, degenerate geometry): infinite error.
             out["time"] = time.perf_counter() - t0
-            out["failure"] = str(exc) or type(exc).__name__
+            out["failure"] = one_line(known)
             return out
         out["time"] = time.perf_counter() - t0
         inliers = np.asarray(res.inliers, dtype=bool)
@@ -324,8 +327,11 @@ def evaluate_pair(evaluator: PairEvaluator, pair: PairInfo) -> dict[str, Any]:
     """One pair's record; a VsmatchError in the front end becomes a recorded failure."""
     try:
         return evaluator(pair)
-    except VsmatchError as exc:
-        return _failed_record(pair, evaluator.settings.methods, str(exc) or type(exc).__name__)
+    except Exception as exc:  # noqa: BLE001 - as_known decides; bugs are re-raised
+        known = as_known(exc)
+        if known is None:
+            raise
+        return _failed_record(pair, evaluator.settings.methods, one_line(known))
 
 
 # ---------------------------------------------------------------------------- summaries
