@@ -354,5 +354,66 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
     click.echo(json.dumps(summary))
 
 
+@main.command("batch")
+@click.argument("source", type=click.Path(path_type=Path))
+@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path),
+              help="Output folder (results, summary.csv/json); rerun with the same one to resume.")
+@click.option("--pairs", "pairs_file", type=click.Path(path_type=Path), default=None,
+              help="With a folder SOURCE: take the pairs from this file (names relative to SOURCE).")
+@click.option("--root", type=click.Path(path_type=Path), default=None,
+              help="With a pairs-file SOURCE: the folder its names are relative to "
+                   "(default: the pairs file's folder).")
+@click.option("--K", "k_file", type=click.Path(path_type=Path), default=None,
+              help="One intrinsics file for every image (any format `pair --K` reads).")
+@click.option("--cameras", type=click.Path(path_type=Path), default=None,
+              help="Per-image intrinsics: 'name width height fx fy cx cy ...' lines, or a "
+                   "COLMAP cameras.txt (with images.txt beside it when it has several cameras).")
+@click.option("--pairing", default="sequential:1", show_default=True,
+              help="For a folder: sequential:W (each image with the next W) or exhaustive.")
+@click.option("--method", default=None, help="Estimator (default: the pipeline's DEFAULT_METHOD).")
+@click.option("--threshold", default=1.0, show_default=True, type=float,
+              help="Inlier threshold in pixels.")
+@click.option("--prob", default=0.999, show_default=True, type=float)
+@click.option("--max-iters", default=10000, show_default=True, type=int)
+@click.option("--weights", default="default", show_default=True, help="VSFormer weights.")
+@click.option("--backend", type=click.Choice(["torch", "onnx"]), default="torch", show_default=True)
+@click.option("--onnx", "onnx_file", type=click.Path(path_type=Path), default=None,
+              help="ONNX graph for --backend onnx.")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@click.option("--workers", default=1, show_default=True, type=int,
+              help="Processes running pairs in parallel (each loads the model once).")
+@click.option("--cache-dir", type=click.Path(path_type=Path), default=None,
+              help="Feature cache folder (default: OUT/features); may be shared between runs.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar and no table.")
+def batch_cmd(source: Path, out_dir: Path, pairs_file: Path | None, root: Path | None,
+              k_file: Path | None, cameras: Path | None, pairing: str, method: str | None,
+              threshold: float, prob: float, max_iters: int, weights: str, backend: str,
+              onnx_file: Path | None, device: str, workers: int, cache_dir: Path | None,
+              quiet: bool) -> None:
+    """Relative poses of many pairs: a folder of images (paired by --pairing) or a pairs file.
+
+    Resumable (a rerun skips finished pairs); a failed pair is recorded with its reason and the
+    run goes on. Exit code 0 when every pair succeeded, 4 when some failed.
+    """
+    from rich.console import Console
+
+    from vsmatch.batch import BatchSettings, render_summary, run_batch
+    from vsmatch.errors import PartialFailure
+
+    settings = BatchSettings(method=method or "", weights=weights, backend=backend, device=device,
+                             onnx=str(onnx_file) if onnx_file else None, threshold=threshold,
+                             prob=prob, max_iters=max_iters)
+    report = run_batch(source, out_dir, pairs_file=pairs_file, root=root, pairing=pairing,
+                       k_file=k_file, cameras=cameras, settings=settings, workers=workers,
+                       cache_dir=cache_dir, progress=not quiet, console=Console(stderr=True))
+    if not quiet:
+        out = Console()
+        out.print(render_summary(report))
+        out.print(f"results in {out_dir / 'pairs'}, summary in {out_dir / 'summary.csv'}")
+    if report.num_failed:
+        raise PartialFailure(f"{report.num_failed} of {len(report.records)} pairs failed; "
+                             f"reasons in {out_dir / 'summary.csv'}")
+
+
 if __name__ == "__main__":
     sys.exit(main())
