@@ -13,6 +13,8 @@ Checkpoints are read only with ``torch.load(..., weights_only=True)``.
 from __future__ import annotations
 
 import hashlib
+import pickle
+import re
 import json
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -226,9 +228,20 @@ def read_official(path: str | Path) -> dict[str, Tensor]:
         raise WeightsError(f"checkpoint not found: {p}")
     try:
         obj = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:  # truncated zip, foreign pickle, not a torch file at all ...
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        raise WeightsError(f"cannot read checkpoint {p}: {first}") from None
+    except pickle.UnpicklingError as exc:
+        m = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
+        if m is None:
+            raise WeightsError(f"cannot read checkpoint {p}: not a PyTorch checkpoint") from None
+        raise WeightsError(
+            f"checkpoint {p} is not a plain tensor checkpoint: it pickles {m.group(1)}, "
+            "which torch.load(weights_only=True) refuses"
+        ) from None
+    except Exception as exc:  # truncated zip, not a torch file at all ...
+        text = str(exc)
+        if "central directory" in text or "zip archive" in text or isinstance(exc, EOFError):
+            raise WeightsError(f"cannot read checkpoint {p}: truncated or corrupt file") from None
+        first = (text.strip().splitlines() or [type(exc).__name__])[0]
+        raise WeightsError(f"cannot read checkpoint {p}: {first[:200]}") from None
     if isinstance(obj, Mapping) and "state_dict" in obj:
         obj = obj["state_dict"]
     elif isinstance(obj, Mapping) and "model" in obj and isinstance(obj["model"], Mapping):

@@ -1,0 +1,65 @@
+"""The PyTorch pruner backend: VSFormer on one pair, numpy in, :class:`PrunerOutput` out."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from vsmatch.errors import VsmatchError
+from vsmatch.geometry import symmetric_epipolar_distance
+from vsmatch.model import VSFormer, load
+from vsmatch.runtime import PrunerOutput
+
+__all__ = ["TorchPruner", "scores_from_output"]
+
+
+def scores_from_output(out: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-input probabilities and the final kept indices of one sample (batch index 0).
+
+    The network scores each correspondence at the deepest stage that still sees it:
+    sigmoid(w2_mask) for the N2 kept by both prunings, sigmoid(w1_it2) for those dropped by the
+    second pruning, sigmoid(w1_it1) for those dropped by the first.  ``kept`` are the N2 final
+    correspondences (indices into 0..n-1) ordered by decreasing sigmoid(w2_mask), ties by
+    network order (stable).
+    """
+    w0_1, w1_1, w0_2, w1_2, w2m = (t[0].detach().float().cpu() for t in out["logits"])
+    idx1 = out["idx_prune1"][0].cpu()
+    idx2o = out["idx_prune2_orig"][0].cpu()
+    s = torch.sigmoid(w1_1).clone()
+    s[idx1] = torch.sigmoid(w1_2)
+    p2 = torch.sigmoid(w2m)
+    s[idx2o] = p2
+    order = torch.argsort(p2, descending=True, stable=True)
+    return s.numpy().astype(np.float32), idx2o[order].numpy().astype(np.int64)
+
+
+class TorchPruner:
+    """``TorchPruner(weights="default", device="cpu")(xn (N,4), img0 (3,120,160), img1)``.
+
+    weights: "default", a ``.safetensors`` / official ``.pth`` path, or a ready VSFormer.
+    The network runs in float32, eval mode, under ``torch.inference_mode``.  ``E`` is the
+    network's e_hat as a 3x3 float64 matrix; ``epi`` is recomputed in float64 from it for all N
+    inputs (the official ``y_hat`` up to float32 rounding).
+    """
+
+    def __init__(self, weights: str | VSFormer = "default", device: str = "cpu") -> None:
+        if device == "cuda" and not torch.cuda.is_available():
+            raise VsmatchError("device 'cuda' requested but CUDA is not available")
+        self.device = torch.device(device)
+        net = weights if isinstance(weights, VSFormer) else load(weights, device=self.device)
+        self.net = net.to(self.device).float().eval()
+
+    def __call__(self, xn: np.ndarray, img0: np.ndarray, img1: np.ndarray) -> PrunerOutput:
+        xn = np.asarray(xn, np.float32)
+        if xn.ndim != 2 or xn.shape[1] != 4:
+            raise VsmatchError(f"pruner input must be (N, 4) normalised correspondences, got {xn.shape}")
+        n = xn.shape[0]
+        x = torch.from_numpy(np.ascontiguousarray(xn)).to(self.device).view(1, 1, n, 4)
+        i0 = torch.as_tensor(np.asarray(img0, np.float32), device=self.device)[None]
+        i1 = torch.as_tensor(np.asarray(img1, np.float32), device=self.device)[None]
+        with torch.inference_mode():
+            out = self.net(x, i0, i1)
+        scores, kept = scores_from_output(out, n)
+        e = out["e_hat"][0].detach().cpu().double()
+        xd = torch.from_numpy(xn).double()[None]
+        epi = symmetric_epipolar_distance(xd[..., :2], xd[..., 2:], e[None])[0]
+        return PrunerOutput(scores=scores, E=e.reshape(3, 3).numpy(), kept=kept, epi=epi.numpy())
