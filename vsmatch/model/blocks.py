@@ -188,9 +188,15 @@ def length_similarity(pts_q: Tensor, pts_k: Tensor) -> Tensor:
     difference (no abs, no exp; the diagonal is exactly 0).  Computed from coordinate
     differences, not the inner-product expansion, so near points keep their precision.
     """
-    d1 = (pts_q[:, :, None, 0:2] - pts_k[:, None, :, 0:2]).square().sum(-1).sqrt()
-    d2 = (pts_q[:, :, None, 2:4] - pts_k[:, None, :, 2:4]).square().sum(-1).sqrt()
-    return d1 - d2
+    # One (B, m, n) difference per coordinate rather than a (B, m, n, 2) tensor summed over its
+    # last axis: bit-identical (dx*dx + dy*dy is that sum), and ONNX Runtime's broadcast Sub /
+    # ReduceSum on a size-2 inner axis was ~5x slower than plain (m, n) ops.
+    def dist(a: Tensor, b: Tensor) -> Tensor:
+        dx = a[:, :, None, 0] - b[:, None, :, 0]
+        dy = a[:, :, None, 1] - b[:, None, :, 1]
+        return (dx * dx + dy * dy).sqrt()
+
+    return dist(pts_q[..., 0:2], pts_k[..., 0:2]) - dist(pts_q[..., 2:4], pts_k[..., 2:4])
 
 
 def attention(
