@@ -49,7 +49,7 @@ from vsmatch.errors import InputError, VsmatchError
 from vsmatch.model.loss import LossConfig, MatchLoss
 
 __all__ = ["TrainConfig", "open_source", "DataStream", "collate", "train", "validate",
-           "save_weights", "load_state"]
+           "save_weights", "load_state", "parameter_digest"]
 
 VAL_INLIER_TH = 3e-5  # official AUC-path inlier mask on y_hat (config.thr)
 LOG_FIELDS = ["step", "epoch", "wall_s", "ms_step", "lr", "n_points", "total", "cls",
@@ -552,8 +552,32 @@ def train(cfg: TrainConfig, resume: bool = False, console: Any = None) -> dict[s
             progress.stop()
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
+    summary: dict[str, Any] = {
+        "step": step, "best_auc5": best["auc5"], "best_step": best["step"],
+        "wall_s": wall_before + time.time() - t_start, "skipped": skipped_total,
+        "lr": lr, "essential_warmup": warmup, "world_size": world}
     if distributed:
+        # Proof that DDP kept the replicas identical: every rank hashes its parameters.
+        digests: list[Any] = [None] * world
+        dist.all_gather_object(digests, parameter_digest(net))
+        summary["rank_digests"] = digests
+        summary["ranks_in_sync"] = len(set(digests)) == 1
+        if is_main:
+            (out / "ddp_ranks.json").write_text(json.dumps(
+                {"step": step, "world_size": world, "digests": digests,
+                 "in_sync": summary["ranks_in_sync"]}, indent=1))
+            _say(f"DDP: {world} ranks, parameters {'identical' if summary['ranks_in_sync'] else 'DIFFER'}")
         dist.barrier()
-    return {"step": step, "best_auc5": best["auc5"], "best_step": best["step"],
-            "wall_s": wall_before + time.time() - t_start, "skipped": skipped_total,
-            "lr": lr, "essential_warmup": warmup}
+    return summary
+
+
+def parameter_digest(net: torch.nn.Module) -> str:
+    """sha256 over every parameter's bytes in name order (BatchNorm running statistics are
+    excluded: under DDP each rank updates them from its own batch, as in the official script)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name, p in sorted(net.named_parameters()):
+        h.update(name.encode())
+        h.update(p.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()

@@ -1,0 +1,91 @@
+"""The synthetic generator: several planes, exact ground truth, real SIFT, documented keys."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vsmatch.camera import Camera, denormalize_points, normalize_points
+from vsmatch.data.build import build_synth, synth_one
+from vsmatch.data.cache import PairCache, epipolar_distance_np
+from vsmatch.data.synth import random_scene, render, synth_pair, true_correspondences
+
+
+@pytest.fixture(scope="module")
+def synth():
+    rng = np.random.default_rng(6)
+    r = None
+    while r is None:
+        r = synth_pair(rng, 0)
+    return r
+
+
+def test_scene_has_several_planes_at_different_depths():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        sc = random_scene(rng)
+        assert len(sc.planes) >= 3
+        depths = [float(p.centre[2]) for p in sc.planes]
+        assert max(depths) - min(depths) > 1.0
+        R, t = sc.relative_pose()
+        assert np.allclose(R @ R.T, np.eye(3)) and np.linalg.norm(t) > 1e-3
+
+
+def test_true_correspondences_have_zero_epipolar_distance_random_ones_not(synth):
+    rec, scene, (d0, d1) = synth
+    p0, p1 = true_correspondences(scene, d0, d1, 3000, np.random.default_rng(1))
+    assert len(p0) > 300  # the two views overlap
+    c0, c1 = Camera(scene.K0, None), Camera(scene.K1, None)
+    xs = np.c_[normalize_points(p0, c0), normalize_points(p1, c1)]
+    y_true = epipolar_distance_np(xs, rec.E)
+    assert y_true.max() < 1e-4 and np.median(y_true) < 1e-20
+    shuffled = xs.copy()
+    shuffled[:, 2:] = shuffled[np.random.default_rng(2).permutation(len(xs)), 2:]
+    assert (epipolar_distance_np(shuffled, rec.E) < 1e-4).mean() < 0.2
+    # Depth is not a single plane: the eight-point system is not degenerate.
+    z = d0[np.isfinite(d0)]
+    assert np.percentile(z, 90) / np.percentile(z, 10) > 1.3
+
+
+def test_sift_inliers_agree_with_the_rendered_geometry(synth):
+    """Labelled inliers among the real SIFT NN matches land where the depth map sends them."""
+    rec, scene, (d0, d1) = synth
+    assert rec.xs.shape[1] == 4 and 200 <= len(rec.xs) <= 2000
+    assert rec.ys.shape == (len(rec.xs),) and rec.virt.shape == (400, 4)
+    assert rec.img0.shape == (3, 120, 160) and rec.img0.dtype == np.uint8
+    inl = rec.ys < 1e-4
+    assert inl.sum() >= 20 and inl.mean() < 0.9  # NN matches include outliers, as real data
+    def transfer_error(sel: np.ndarray) -> np.ndarray:
+        k0 = denormalize_points(rec.xs[sel, :2].astype(np.float64), Camera(scene.K0, None))
+        k1 = denormalize_points(rec.xs[sel, 2:].astype(np.float64), Camera(scene.K1, None))
+        ix = np.clip(np.rint(k0).astype(int), 0, [scene.size[0] - 1, scene.size[1] - 1])
+        z = d0[ix[:, 1], ix[:, 0]]
+        X = np.c_[k0, np.ones(len(k0))] @ np.linalg.inv(scene.K0).T * z[:, None]
+        X1 = (X - scene.C1) @ scene.R1.T
+        proj = (X1 / X1[:, 2:]) @ scene.K1.T
+        return np.linalg.norm(proj[:, :2] - k1, axis=1)
+
+    # The epipolar label also admits wrong matches that happen to lie near their epipolar line
+    # (as the official labels do), but most labelled inliers are true matches...
+    e_in = transfer_error(inl)
+    assert (e_in < 3).sum() >= 50 and (e_in < 3).mean() > 0.6
+    # ...and no true match is labelled an outlier.
+    assert (transfer_error(~inl) < 1).sum() <= 0.01 * (e_in < 3).sum()
+
+
+def test_render_is_exact_without_photometric_changes():
+    rng = np.random.default_rng(3)
+    sc = random_scene(rng)
+    a, d = render(sc, 0, np.random.default_rng(4), photometric=False)
+    b, _ = render(sc, 0, np.random.default_rng(5), photometric=False)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (480, 640, 3) and a.dtype == np.uint8 and np.isfinite(d).all()
+
+
+def test_build_synth_is_deterministic_and_documented(tmp_path):
+    p, n = build_synth(tmp_path / "s.h5", 2, seed=7)
+    c = PairCache.open(p)
+    assert n == 2 and len(c) == 2 and "seed=7" in c.source
+    again = synth_one(7, 1)
+    np.testing.assert_array_equal(c[1]["xs"], again.xs)
+    np.testing.assert_array_equal(c[1]["ys"], again.ys)
+    assert c[0]["name0"] == "synth000000_0"
