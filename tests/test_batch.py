@@ -17,7 +17,6 @@ from click.testing import CliRunner
 
 from conftest import read_gt_pair, run_cli
 from vsmatch.batch import (
-    BatchSettings,
     list_images,
     make_pairs,
     parse_pairing,

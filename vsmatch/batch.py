@@ -28,6 +28,7 @@ while it works.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
@@ -37,8 +38,8 @@ import os
 import re
 import time
 import traceback
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -473,14 +474,13 @@ class BatchWorker:
         if is_vsformer(s.method):
             _ = self.est.pruner  # load the model now, once per worker; bad weights fail here
 
-    def extract(self, name: str) -> tuple[str, str | None, float]:
-        """Features of one image into the cache -> (name, failure reason or None, seconds)."""
-        t0 = time.perf_counter()
+    def extract(self, name: str) -> tuple[str, tuple[str, str] | None]:
+        """Features of one image into the cache -> (name, None or (reason, error type))."""
         try:
             self.cache.get(self.root / name)
-            return name, None, time.perf_counter() - t0
+            return name, None
         except Exception as exc:  # noqa: BLE001 - one bad image must not stop the run
-            return name, _reason(exc), time.perf_counter() - t0
+            return name, (_reason(exc), type(exc).__name__)
 
     def run_pair(self, pair: BatchPair) -> dict[str, Any]:
         """Estimate one pair and write its result or failure record; returns the record."""
@@ -518,10 +518,15 @@ def _init_worker(cfg: WorkerConfig) -> None:
     _WORKER = BatchWorker(cfg)
 
 
-def _forget_worker() -> None:
-    # workers == 1 ran in this process: drop its caches once the run is over.
+@contextlib.contextmanager
+def _forgetting_worker() -> Iterator[None]:
+    # With workers == 1 the worker lives in this process: drop it (its caches, its model
+    # reference) when the run ends, however it ends.
     global _WORKER
-    _WORKER = None
+    try:
+        yield
+    finally:
+        _WORKER = None
 
 
 def _task(item: tuple[str, Any]) -> tuple[str, Any]:
@@ -658,7 +663,7 @@ def run_batch(
     from vsmatch.parallel import WorkerPool
     from vsmatch.pipeline import DEFAULT_METHOD, parse_method
 
-    settings = settings or BatchSettings()
+    settings = replace(settings or BatchSettings())  # a copy: the caller's is not changed
     settings.method = str(settings.method or DEFAULT_METHOD).strip().lower()
     parse_method(settings.method)
     if not (settings.threshold > 0 and math.isfinite(settings.threshold)):
@@ -694,19 +699,19 @@ def run_batch(
                 records[p.index] = rec
         resumed = len(pairs) - len(pending)
         images = list(dict.fromkeys(n for p in pending for n in (p.name0, p.name1)))
-        failed_images: dict[str, str] = {}
+        failed_images: dict[str, tuple[str, str]] = {}  # name -> (reason, error type)
         cfg = WorkerConfig(str(base), str(out), str(layout.features), settings, intr)
         workers = max(1, min(workers, len(pending)))
         bar = _progress(console, progress)
-        with bar, WorkerPool(workers if pending else 1, _init_worker if pending else None,
-                             (cfg,)) as pool:
+        with _forgetting_worker(), bar, WorkerPool(
+                workers if pending else 1, _init_worker if pending else None, (cfg,)) as pool:
             if pending:
                 t_img = bar.add_task("features", total=len(images))
                 chunk = max(1, min(8, len(images) // (workers * 4)))
-                for _, (name, reason, _s) in pool.imap_unordered(
+                for _, (name, failure) in pool.imap_unordered(
                         _task, [("image", n) for n in images], chunksize=chunk):
-                    if reason is not None:
-                        failed_images[name] = reason
+                    if failure is not None:
+                        failed_images[name] = failure
                     bar.advance(t_img)
                 t_pair = bar.add_task("pairs", total=len(pairs), completed=resumed)
                 todo = []
@@ -716,10 +721,11 @@ def run_batch(
                         todo.append(p)
                         continue
                     # Known from the features phase: record without estimating.
-                    records[p.index] = write_failure(layout, p, failed_images[bad], "ImageError",
-                                                     keys[p.index])
+                    records[p.index] = write_failure(layout, p, *failed_images[bad], keys[p.index])
                     bar.advance(t_pair)
                 nfail = sum(r is not None and r["status"] != "ok" for r in records)
+                if nfail:
+                    bar.update(t_pair, description=f"pairs ({nfail} failed)")
                 chunk = max(1, min(8, len(todo) // (workers * 4)))
                 for _, rec in pool.imap_unordered(_task, [("pair", p) for p in todo],
                                                   chunksize=chunk):
@@ -728,9 +734,9 @@ def run_batch(
                         nfail += 1
                         bar.update(t_pair, description=f"pairs ({nfail} failed)")
                     bar.advance(t_pair)
-        _forget_worker()
         final = [r for r in records if r is not None]
-        report = BatchReport(final, failed_images, out, time.perf_counter() - t_start,
+        report = BatchReport(final, {n: r for n, (r, _) in failed_images.items()}, out,
+                             time.perf_counter() - t_start,
                              computed=len(pending), resumed=resumed)
         write_summary(report, layout, settings, desc, intr.source, workers)
     return report
