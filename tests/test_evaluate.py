@@ -1,18 +1,33 @@
-"""Metric functions on hand-made error lists whose AUC and mAP are known."""
+"""Metrics on hand-made error lists whose AUC and mAP are known; the runner on real pairs."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from vsmatch.camera import Camera
+from vsmatch.data.pairs import PairInfo, read_pairs
+from vsmatch.errors import InputError
 from vsmatch.evaluate import (
+    CLASSIC_METHODS,
+    EvalSettings,
     accuracy_at,
+    build_report,
+    gt_inlier_mask,
+    load_report,
     median_or_inf,
+    parse_methods,
     pose_auc,
     pose_errors,
     pose_map,
     precision_recall_f1,
+    resolve_distortion,
+    run_eval,
+    select_pairs,
+    summarize_method,
+    write_report,
 )
 
 # 4 pairs, one failure. Recall curve (0,0) (1,.25) (3,.5) (7,.75) (inf,1), computed by hand:
@@ -111,26 +126,6 @@ def test_median_counts_failures() -> None:
 
 
 # ----------------------------------------------------------------------------- runner pieces
-
-from pathlib import Path  # noqa: E402
-
-from vsmatch.camera import Camera  # noqa: E402
-from vsmatch.data.pairs import PairInfo, read_pairs  # noqa: E402
-from vsmatch.errors import InputError  # noqa: E402
-from vsmatch.evaluate import (  # noqa: E402
-    CLASSIC_METHODS,
-    EvalSettings,
-    build_report,
-    gt_inlier_mask,
-    load_report,
-    parse_methods,
-    resolve_distortion,
-    run_eval,
-    select_pairs,
-    summarize_method,
-    write_report,
-)
-
 
 def _rot(axis: np.ndarray, deg: float) -> np.ndarray:
     import cv2
