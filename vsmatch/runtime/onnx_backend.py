@@ -1,0 +1,149 @@
+"""The onnxruntime pruner backend: the exported VSFormer graph, without PyTorch.
+
+``OnnxPruner(path)(xn (N,4), img0 (3,120,160), img1) -> PrunerOutput`` gives what
+:class:`vsmatch.runtime.torch_backend.TorchPruner` gives for the same weights (the graph is
+made by ``vsmatch export-onnx``; see :mod:`vsmatch.export` for its inputs and outputs).
+
+This module must never import torch (a test blocks the import): it uses numpy, onnxruntime
+and the numpy half of :mod:`vsmatch.geometry`.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vsmatch.errors import InputError, TooFewMatchesError, VsmatchError, WeightsError
+from vsmatch.geometry import epipolar_distance
+from vsmatch.runtime import PrunerOutput
+
+__all__ = ["OnnxPruner", "GRAPH_INPUTS", "REQUIRED_OUTPUTS"]
+
+#: name -> (element type, shape); None is a dynamic dimension (the number of correspondences)
+GRAPH_INPUTS: dict[str, tuple[str, tuple[int | None, ...]]] = {
+    "x": ("tensor(float)", (1, None, 4)),
+    "image0": ("tensor(float)", (1, 3, 120, 160)),
+    "image1": ("tensor(float)", (1, 3, 120, 160)),
+}
+REQUIRED_OUTPUTS = ("scores", "E", "epi", "kept")
+FORMAT = "vsmatch.vsformer-pruner"  # = vsmatch.export.FORMAT (not imported: export needs torch)
+MIN_POINTS = 16  # = vsmatch.model.MIN_POINTS, unless the graph's metadata says otherwise
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    line = text.splitlines()[0] if text else type(exc).__name__
+    return line[:300]
+
+
+class OnnxPruner:
+    """VSFormer as an ONNX graph run by onnxruntime (CPU).
+
+    path: a ``.onnx`` file written by ``vsmatch export-onnx``.  threads: intra-op threads
+    (None: onnxruntime's default, one per physical core).  A missing, unreadable or
+    foreign graph raises WeightsError with a one-line message.
+    """
+
+    def __init__(self, path: str | os.PathLike, threads: int | None = None) -> None:
+        p = Path(path)
+        if not p.is_file():
+            raise WeightsError(f"ONNX file not found: {p}")
+        try:
+            import onnxruntime as ort
+        except ModuleNotFoundError:
+            raise VsmatchError("the onnx backend needs onnxruntime: pip install onnxruntime") from None
+        so = ort.SessionOptions()
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.log_severity_level = 3  # errors only: a CLI prints one line per failure
+        if threads is not None:
+            so.intra_op_num_threads = int(threads)
+        try:
+            self.session = ort.InferenceSession(str(p), so, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # InvalidProtobuf, Fail, InvalidGraph, NoSuchFile ...
+            raise WeightsError(f"cannot load ONNX graph {p}: {_first_line(exc)}") from None
+        self.path = p
+        self.metadata: dict[str, str] = dict(self.session.get_modelmeta().custom_metadata_map)
+        self._check_signature()
+        self.min_points = int(self.metadata.get("min_points", MIN_POINTS))
+        self.output_names = [o.name for o in self.session.get_outputs()]
+
+    def _check_signature(self) -> None:
+        """WeightsError unless the graph has the pruner's inputs and outputs."""
+        p = self.path
+        fmt = self.metadata.get("vsmatch_format")
+        if fmt is not None and fmt != FORMAT:
+            raise WeightsError(f"ONNX graph {p} is a {fmt!r} graph, not a vsmatch pruner ({FORMAT})")
+        got = {i.name: i for i in self.session.get_inputs()}
+        if set(got) != set(GRAPH_INPUTS):
+            raise WeightsError(
+                f"ONNX graph {p} does not fit the vsmatch pruner: inputs {sorted(got)}, "
+                f"expected {sorted(GRAPH_INPUTS)} (export it with vsmatch export-onnx)"
+            )
+        for name, (dtype, shape) in GRAPH_INPUTS.items():
+            arg = got[name]
+            ok = arg.type == dtype and len(arg.shape) == len(shape) and all(
+                (want is None and not isinstance(have, int)) or have == want
+                for have, want in zip(arg.shape, shape)
+            )
+            if not ok:
+                want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+                raise WeightsError(
+                    f"ONNX graph {p}: input {name!r} is {arg.type} {list(arg.shape)}, expected "
+                    f"float32 {want}"
+                )
+        outs = {o.name for o in self.session.get_outputs()}
+        missing = [o for o in REQUIRED_OUTPUTS if o not in outs]
+        if missing:
+            raise WeightsError(f"ONNX graph {p} has no output {missing[0]!r} (outputs: {sorted(outs)})")
+
+    @property
+    def info(self) -> dict[str, Any]:
+        """The graph's metadata (variant, weights, opset, ...) as written by the export."""
+        d: dict[str, Any] = dict(self.metadata)
+        if "config" in d:
+            try:
+                d["config"] = json.loads(d["config"])
+            except ValueError:
+                pass
+        return d
+
+    def run_graph(self, x: np.ndarray, image0: np.ndarray, image1: np.ndarray) -> dict[str, np.ndarray]:
+        """Raw graph outputs by name; x (1, N, 4), images (1, 3, 120, 160) float32."""
+        feed = {"x": np.ascontiguousarray(x, np.float32),
+                "image0": np.ascontiguousarray(image0, np.float32),
+                "image1": np.ascontiguousarray(image1, np.float32)}
+        try:
+            res = self.session.run(None, feed)
+        except Exception as exc:  # a runtime failure inside the graph is not user input
+            raise VsmatchError(f"ONNX graph {self.path} failed to run: {_first_line(exc)}") from None
+        return dict(zip(self.output_names, res))
+
+    def __call__(self, xn: np.ndarray, img0: np.ndarray, img1: np.ndarray) -> PrunerOutput:
+        xn = np.asarray(xn, np.float32)
+        if xn.ndim != 2 or xn.shape[1] != 4:
+            raise InputError(f"pruner input must be (N, 4) normalised correspondences, got {xn.shape}")
+        n = xn.shape[0]
+        if n < self.min_points:
+            raise TooFewMatchesError(f"VSFormer needs at least {self.min_points} correspondences, got {n}")
+        if not np.isfinite(xn).all():
+            raise InputError("pruner input holds NaN or infinite coordinates")
+        imgs = []
+        for i, img in enumerate((img0, img1)):
+            a = np.asarray(img, np.float32)
+            if a.shape != GRAPH_INPUTS["image0"][1][1:]:
+                raise InputError(f"model image {i} must be (3, 120, 160) RGB 0-255, got {a.shape}")
+            imgs.append(a[None])
+        r = self.run_graph(xn[None], imgs[0], imgs[1])
+        E = np.asarray(r["E"], np.float64).reshape(3, 3)
+        # float64 from E, as the torch backend does (the graph's own float32 epi agrees to
+        # float32 rounding; the export check compares the two).
+        epi = epipolar_distance(xn[:, :2], xn[:, 2:], E)
+        return PrunerOutput(
+            scores=np.asarray(r["scores"], np.float32).reshape(n),
+            E=E,
+            kept=np.asarray(r["kept"], np.int64).reshape(-1),
+            epi=epi,
+        )
