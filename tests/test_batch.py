@@ -313,3 +313,113 @@ def test_input_errors_are_one_line(shared_data: Path, tmp_path: Path) -> None:
     # An OUT the OS cannot create (a file in the way): one line, exit 2.
     code, msg = run(folder, "--out", K / "sub", "--K", K)
     assert code == 2 and "cannot create" in msg
+
+
+# ----------------------------------------------------------------------------- the fault edits
+
+
+def test_truncated_jpeg_detection(tmp_path: Path) -> None:
+    from vsmatch.errors import ImageError
+    from vsmatch.features import _is_truncated_jpeg, load_image
+
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur(rng.integers(0, 255, (120, 160, 3), dtype=np.uint8), (5, 5), 0)
+    base = cv2.imencode(".jpg", img)[1].tobytes()
+    prog = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
+    thumb = cv2.imencode(".jpg", cv2.resize(img, (40, 30)))[1].tobytes()
+    # An APP1 segment that carries a whole JPEG (as EXIF thumbnails do), then the main image.
+    app1 = b"\xff\xe1" + (len(thumb) + 2 + 6).to_bytes(2, "big") + b"Exif\0\0" + thumb
+    with_thumb = base[:2] + app1 + base[2:]
+
+    def check(name: str, data: bytes) -> bool:
+        p = tmp_path / name
+        p.write_bytes(data)
+        return _is_truncated_jpeg(p)
+
+    for name, data in (("base", base), ("prog", prog), ("thumb", with_thumb),
+                       ("trailer", base + b"\0" * 100 + b"more data")):
+        assert not check(name + ".jpg", data), name
+        assert load_image(tmp_path / (name + ".jpg")).shape == (120, 160, 3)
+    for cut in (3, 20, len(base) // 2, len(base) - 2):
+        assert check("cut.jpg", base[:cut]), cut
+    assert check("prog_cut.jpg", prog[: len(prog) * 2 // 3])
+    assert check("thumb_cut.jpg", with_thumb[: len(with_thumb) - 50])  # the thumbnail's EOI is no help
+    assert not check("png.jpg", cv2.imencode(".png", img)[1].tobytes())  # not a JPEG: decoder decides
+    with pytest.raises(ImageError, match="truncated JPEG"):
+        load_image(tmp_path / "thumb_cut.jpg")
+
+
+def test_matches_onto_few_keypoints_are_too_few() -> None:
+    from vsmatch.camera import Camera
+    from vsmatch.errors import TooFewMatchesError
+    from vsmatch.features import Matches
+    from vsmatch.pipeline import estimate_from_matches
+
+    rng = np.random.default_rng(1)
+    k0 = rng.uniform(0, 600, (200, 2)).astype(np.float32)
+    k1 = rng.uniform(0, 600, (3, 2)).astype(np.float32)  # a 16x16 image's few keypoints
+    idx = np.stack([np.arange(200), rng.integers(0, 3, 200)], axis=1)
+    m = Matches(idx, np.zeros(200, np.float32), np.full(200, 0.5, np.float32), np.zeros(200, bool))
+    cam = Camera(np.array([[500.0, 0, 300], [0, 500, 300], [0, 0, 1]]))
+    with pytest.raises(TooFewMatchesError, match="only 3 distinct keypoints of image 1"):
+        estimate_from_matches(k0, k1, m, cam, cam, method="magsac")
+
+
+def test_camera_table_formats(tmp_path: Path) -> None:
+    from vsmatch.camera import load_camera_table
+    from vsmatch.errors import IntrinsicsError
+
+    one = tmp_path / "one" / "cameras.txt"
+    one.parent.mkdir()
+    one.write_text("# COLMAP\n1 PINHOLE 640 480 500 510 320.5 240.5\n")
+    t = load_camera_table(one)
+    assert t.get("anything.png").K[0, 2] == 320.0 and t.get("x/y.jpg").width == 640
+    many = tmp_path / "many" / "cameras.txt"
+    many.parent.mkdir()
+    many.write_text("1 PINHOLE 640 480 500 510 320.5 240.5\n2 SIMPLE_RADIAL 800 600 700 400.5 300.5 0.01\n")
+    with pytest.raises(IntrinsicsError, match="images.txt"):
+        load_camera_table(many)
+    (many.parent / "images.txt").write_text(
+        "# Image list with two lines of data per image:\n"
+        "1 1 0 0 0 0 0 0 2 sub/b.jpg\n"
+        "\n"  # no 2-D points: an empty line, which must not shift the records
+        "2 1 0 0 0 0 0 0 1 a.jpg\n"
+        "10.0 20.0 -1 30.0 40.0 5\n")
+    t = load_camera_table(many)
+    assert t.get("a.jpg").width == 640 and t.get("sub/b.jpg").width == 800
+    assert t.get("b.jpg").dist is not None  # by unique file name
+    with pytest.raises(IntrinsicsError, match="no intrinsics for image c.jpg"):
+        t.get("c.jpg")
+    plain = tmp_path / "K.txt"
+    plain.write_text("500 510 320 240\n")
+    assert load_camera_table(plain).default.K[1, 1] == 510
+    bad = tmp_path / "bad.txt"
+    bad.write_text("img.png 640 480 -5 500 320 240\n")
+    with pytest.raises(IntrinsicsError, match="img.png"):
+        load_camera_table(bad)
+
+
+def test_cli_maps_os_errors_and_keeps_bugs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import errno
+
+    import vsmatch.batch as batch
+    from vsmatch.errors import as_known
+
+    assert as_known(ValueError("x")) is None
+    err = as_known(OSError(errno.EACCES, "Permission denied", "/x/y.npz"))
+    assert str(err) == "Permission denied: /x/y.npz" and err.exit_code == 2
+
+    def disk_full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "out" / "f.npz"))
+
+    monkeypatch.setattr(batch, "run_batch", disk_full)
+    res = CliRunner().invoke(main, ["batch", str(tmp_path), "--out", str(tmp_path / "out")])
+    assert res.exit_code == 2 and res.stderr.strip() == (
+        f"error: No space left on device: {tmp_path / 'out' / 'f.npz'}")
+
+    def bug(*a, **k):
+        raise ZeroDivisionError("a bug")
+
+    monkeypatch.setattr(batch, "run_batch", bug)
+    res = CliRunner().invoke(main, ["batch", str(tmp_path), "--out", str(tmp_path / "out")])
+    assert isinstance(res.exception, ZeroDivisionError)  # not swallowed into a one-liner
