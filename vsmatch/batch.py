@@ -772,23 +772,27 @@ def write_summary(report: BatchReport, layout: Layout, settings: BatchSettings,
 
 
 def render_summary(report: BatchReport, max_rows: int = 20):
-    """A rich table of the failed pairs (at most ``max_rows``) under a one-line count."""
+    """One count line, then a rich table of the failed pairs (at most ``max_rows``)."""
     from rich import box
+    from rich.console import Group
     from rich.table import Table
+    from rich.text import Text
 
     rate = f", {report.rate:.2f} pairs/s" if report.rate else ""
-    title = (f"{len(report.records)} pairs: {report.num_ok} ok, {report.num_failed} failed "
-             f"({report.computed} computed, {report.resumed} from an earlier run{rate})")
-    table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD)
+    line = Text(f"{len(report.records)} pairs: {report.num_ok} ok, {report.num_failed} failed "
+                f"({report.computed} computed, {report.resumed} from an earlier run{rate})")
+    failed = [r for r in report.records if r["status"] != "ok"]
+    if not failed:
+        return line
+    table = Table(box=box.SIMPLE_HEAD)
     table.add_column("image0")
     table.add_column("image1")
     table.add_column("reason", overflow="fold")
-    failed = [r for r in report.records if r["status"] != "ok"]
     for r in failed[:max_rows]:
         table.add_row(r["image0"], r["image1"], r["reason"] or "")
     if len(failed) > max_rows:
         table.add_row("…", "…", f"{len(failed) - max_rows} more in summary.csv")
-    return table
+    return Group(line, table)
 
 
 __all__ = [
