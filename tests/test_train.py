@@ -1,0 +1,141 @@
+"""The training loop: a tiny run learns, resume is exact, DDP keeps replicas identical."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vsmatch.data.build import synth_one
+from vsmatch.data.cache import PairCache, make_record, write_cache
+from vsmatch.train import DataStream, TrainConfig, collate, load_state, train, validate
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def tiny_cache(tmp_path_factory) -> Path:
+    """Two synthetic pairs cut to their first 96 correspondences (cheap steps)."""
+    recs = []
+    for i in range(2):
+        r = synth_one(11, i)
+        recs.append(make_record(r.xs[:96], r.R, r.t, r.K0, r.K1, r.img0, r.img1,
+                                r.name0, r.name1, r.ratios[:96], r.mutual[:96]))
+    return write_cache(tmp_path_factory.mktemp("tiny") / "tiny.h5", recs, source="test")
+
+
+def _rows(path: Path) -> list[dict]:
+    with path.open() as fh:
+        return list(csv.DictReader(fh))
+
+
+def _cfg(cache: Path, out: Path, **kw) -> TrainConfig:
+    base = dict(data=[str(cache)], out=str(out), steps=4, batch=2, num_points=None,
+                save_every=100, threads=1, essential_warmup=2, log_every=100)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_tiny_run_lowers_the_loss(tiny_cache, tmp_path):
+    cfg = _cfg(tiny_cache, tmp_path / "run", steps=8, lr=1e-3, essential_warmup=100,
+               val=[str(tiny_cache)], val_every=8, val_pairs=2)
+    summary = train(cfg)
+    rows = _rows(tmp_path / "run" / "log.csv")
+    cls = [float(r["cls"]) for r in rows]
+    assert len(rows) == 8 and summary["step"] == 8
+    assert np.mean(cls[-2:]) < 0.9 * cls[0], cls
+    assert (tmp_path / "run" / "best.safetensors").is_file()
+    val = _rows(tmp_path / "run" / "val.csv")
+    assert {r["source"] for r in val} == {"tiny", "mean"}
+    # The weights load with the model helper's loader.
+    from vsmatch.model import load
+
+    net = load(tmp_path / "run" / "last.safetensors")
+    st = load_state(tmp_path / "run" / "state.pt")
+    assert all(torch.equal(net.state_dict()[k], v) for k, v in st["model"].items())
+
+
+def test_resume_is_exact(tiny_cache, tmp_path):
+    """2 steps + resume 2 steps == 4 steps straight, bit for bit (essential loss switching on
+    in between, so the step counter is restored too)."""
+    train(_cfg(tiny_cache, tmp_path / "a", steps=4))
+    train(_cfg(tiny_cache, tmp_path / "b", steps=2))
+    train(_cfg(tiny_cache, tmp_path / "b", steps=4), resume=True)
+    a, b = load_state(tmp_path / "a" / "state.pt"), load_state(tmp_path / "b" / "state.pt")
+    assert a["step"] == b["step"] == 4
+    assert a["model"].keys() == b["model"].keys()
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    for k, s in a["optimizer"]["state"].items():
+        for name in ("exp_avg", "exp_avg_sq", "step"):
+            assert torch.equal(s[name], b["optimizer"]["state"][k][name])
+    ra, rb = _rows(tmp_path / "a" / "log.csv"), _rows(tmp_path / "b" / "log.csv")
+    assert [r["total"] for r in ra] == [r["total"] for r in rb]
+    assert [r["ess_on"] for r in ra] == ["0", "0", "1", "1"]
+    assert torch.equal(a["rng"]["torch"], b["rng"]["torch"])
+
+
+def test_data_stream_order_and_collate():
+    class Fake:
+        def __init__(self, sizes):
+            self.sizes = sizes
+
+        def __len__(self):
+            return len(self.sizes)
+
+    s = DataStream.__new__(DataStream)
+    s.index = np.arange(10)
+    s.seed = 3
+    s._perm = None
+    seen = [i for step in range(5) for i in s.batch_indices(step, 2)]
+    assert sorted(seen) == list(range(10))  # one epoch = every pair once
+    # Two ranks split each global batch without overlap.
+    r0, r1 = s.batch_indices(0, 2, 0, 2), s.batch_indices(0, 2, 1, 2)
+    assert not set(r0) & set(r1) and r0 == seen[:2]
+    rng = np.random.default_rng(0)
+    items = [{"xs": np.random.rand(n, 4).astype(np.float32), "ys": np.random.rand(n).astype(np.float32),
+              "virt": np.zeros((400, 4), np.float32), "img0": np.zeros((3, 120, 160), np.float32),
+              "img1": np.zeros((3, 120, 160), np.float32)} for n in (50, 70)]
+    b = collate(items, None, rng)
+    assert b["x"].shape == (2, 1, 50, 4) and b["y"].shape == (2, 50) and b["virt"].shape == (2, 400, 4)
+    np.testing.assert_array_equal(b["x"][0, 0].numpy(), items[0]["xs"])  # the smallest is untouched
+    b = collate(items, 30, rng)
+    assert b["x"].shape == (2, 1, 30, 4)
+    # Subsampled rows are rows of the pair, with their own labels.
+    row = b["x"][1, 0, 0].numpy()
+    j = int(np.where((items[1]["xs"] == row).all(1))[0][0])
+    assert b["y"][1, 0].item() == items[1]["ys"][j]
+
+
+def test_validate_reports_auc_per_source(tiny_cache):
+    from vsmatch.model import VSFormer
+
+    torch.manual_seed(0)
+    res = validate(VSFormer(), [PairCache.open(tiny_cache)], max_pairs=2)
+    assert set(res) == {"tiny", "mean"}
+    assert 0.0 <= res["tiny"]["auc5"] <= 1.0 and res["tiny"]["pairs"] == 2
+
+
+def test_ddp_two_processes_gloo_identical_weights(tiny_cache, tmp_path):
+    """torchrun with 2 CPU processes (gloo) for 2 steps: both ranks end with the same weights."""
+    env = dict(os.environ, OMP_NUM_THREADS="1",
+               PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+           "--master_port", str(29500 + os.getpid() % 1000), "-m", "vsmatch.cli", "train",
+           "--data", str(tiny_cache), "--out", str(out), "--steps", "2", "--batch", "1",
+           "--threads", "1", "--save-every", "1", "--essential-warmup", "1"]
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert p.returncode == 0, p.stderr[-3000:]
+    info = json.loads((out / "ddp_ranks.json").read_text())
+    assert info["world_size"] == 2 and len(info["digests"]) == 2 and info["in_sync"], info
+    st = load_state(out / "state.pt")
+    assert st["step"] == 2
+    # The global batch is 2 (1 per rank): lr follows the official rule for it.
+    assert float(_rows(out / "log.csv")[0]["lr"]) == pytest.approx(1e-3 * 2 / 32)
