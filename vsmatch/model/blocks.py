@@ -79,15 +79,19 @@ def instance_norm(
     per-channel affine ``* scale + shift`` applied in the same pass (a folded eval BatchNorm).
 
     x: (B, ..., C); dims: the point axes, e.g. (1,) for (B, N, C) or (1, 2) for (B, n, k, C).
+
+    Two passes (mean, then the mean square of the centred values), which is as accurate as
+    ``torch.var_mean`` but ~20x faster here: var_mean's Welford kernel is slow when the reduced
+    axes are not the innermost one, and in the (B, N, C) layout they never are.
     """
-    var, mean = torch.var_mean(x, dim=dims, keepdim=True, correction=0)
-    a = torch.rsqrt(var + eps)
+    d = x - x.mean(dim=dims, keepdim=True)
+    a = torch.rsqrt(d.square().mean(dim=dims, keepdim=True) + eps)
     if scale is not None:
         a = a * scale
-    b = -mean * a
-    if shift is not None:
-        b = b + shift
-    return torch.addcmul(b, x, a)
+    if not torch.is_grad_enabled() or not d.requires_grad:
+        d = d.mul_(a)  # d is our own temporary: reuse its memory
+        return d if shift is None else d.add_(shift)
+    return d * a if shift is None else torch.addcmul(shift, d, a)
 
 
 def _norm_bn(block: FastModule, x: Tensor, bn: BatchNorm, dims: tuple[int, ...], eps: float) -> Tensor:
@@ -199,13 +203,24 @@ def length_similarity(pts_q: Tensor, pts_k: Tensor) -> Tensor:
     return dist(pts_q[..., 0:2], pts_k[..., 0:2]) - dist(pts_q[..., 2:4], pts_k[..., 2:4])
 
 
+def _length_similarity_t(cq: Tensor, ck: Tensor) -> Tensor:
+    """:func:`length_similarity` from coordinate-major inputs, cq: (B, 4, m), ck: (B, 4, n).
+
+    The same differences, but every operand is a contiguous (B, m, n) plane and ``hypot``
+    fuses square, sum and root (equal to within an ulp): 2.5x faster in eager PyTorch.
+    """
+    d1 = torch.hypot(cq[:, 0, :, None] - ck[:, 0, None, :], cq[:, 1, :, None] - ck[:, 1, None, :])
+    d2 = torch.hypot(cq[:, 2, :, None] - ck[:, 2, None, :], cq[:, 3, :, None] - ck[:, 3, None, :])
+    return d1.sub_(d2)
+
+
 def attention(
     q: Tensor,
     k: Tensor,
     v: Tensor,
     pts: Tensor | None = None,
     fast: bool = True,
-    chunk_elems: int = 1 << 22,
+    chunk_elems: int = 1 << 21,
 ) -> Tensor:
     """Multi-head attention, with the official length-similarity modulation when ``pts`` is given.
 
@@ -231,12 +246,13 @@ def attention(
     n = k.shape[2]
     step = max(1, min(m, chunk_elems // max(1, B * h * n)))
     kt = k.transpose(-1, -2)
+    coords = pts.transpose(1, 2).contiguous()  # (B, 4, n)
     outs = []
     inplace = not torch.is_grad_enabled() or not (q.requires_grad or k.requires_grad)
     for s in range(0, m, step):
         e = min(m, s + step)
         scores = q[:, :, s:e] @ kt  # (B, h, c, n)
-        lsim = length_similarity(pts[:, s:e], pts).mul_(scale)[:, None]  # (B, 1, c, n)
+        lsim = _length_similarity_t(coords[:, :, s:e], coords).mul_(scale)[:, None]  # (B, 1, c, n)
         if inplace:
             scores.mul_(lsim)
             scores = torch.softmax(scores, dim=-1)

@@ -38,9 +38,10 @@ def knn_indices(f: Tensor, k: int) -> Tensor:
     in the official expression order, (-|f_j|^2 + 2 f_i.f_j) - |f_i|^2, and ``topk`` runs over
     the full row including i itself, so self is first unless a duplicate ties it (§10.2).
     """
-    inner = -2 * (f @ f.transpose(1, 2))  # (B, n, n)
     xx = f.square().sum(-1, keepdim=True)  # (B, n, 1)
-    score = -xx.transpose(1, 2) - inner - xx
+    # Official: inner = -2 f f^T; score = -xx^T - inner - xx.  (-a) - (-2m) rounds exactly
+    # like 2m - a, and the scaling by 2 is exact, so this in-place form is bit-identical.
+    score = torch.bmm(f, f.transpose(1, 2)).mul_(2).sub_(xx.transpose(1, 2)).sub_(xx)  # (B, n, n)
     return score.topk(k, dim=-1)[1]
 
 

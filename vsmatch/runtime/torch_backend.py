@@ -9,7 +9,37 @@ from vsmatch.geometry import symmetric_epipolar_distance
 from vsmatch.model import VSFormer, load
 from vsmatch.runtime import PrunerOutput
 
-__all__ = ["TorchPruner", "scores_from_output"]
+__all__ = ["TorchPruner", "scores_from_output", "tune_malloc"]
+
+_MALLOC_TUNED: bool | None = None
+
+
+def tune_malloc() -> bool:
+    """Keep freed memory in glibc's heap instead of unmapping it (once per process).
+
+    glibc serves every block above its mmap threshold (128 KiB .. 32 MiB) with a fresh mmap
+    and returns it on free, so each of the network's large temporaries (the (n, k, C) graph
+    tensors are 9 MB at N = 2000) is page-faulted in again on every use: about half the
+    forward time on this machine.  Raising the mmap and trim thresholds (``mallopt``) makes
+    freed blocks reusable, the same effect as running under tcmalloc.  The price is that the
+    process keeps its peak heap.  Returns False where it does not apply (not glibc).
+    """
+    global _MALLOC_TUNED
+    if _MALLOC_TUNED is not None:
+        return _MALLOC_TUNED
+    _MALLOC_TUNED = False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+        for threshold in (1 << 30, 1 << 25):  # newer glibc accepts 1 GiB, older cap at 32 MiB
+            if libc.mallopt(M_MMAP_THRESHOLD, threshold):
+                _MALLOC_TUNED = bool(libc.mallopt(M_TRIM_THRESHOLD, 1 << 30))
+                break
+    except (OSError, AttributeError):
+        pass
+    return _MALLOC_TUNED
 
 
 def scores_from_output(out: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -38,10 +68,15 @@ class TorchPruner:
     weights: "default", a ``.safetensors`` / official ``.pth`` path, or a ready VSFormer.
     The network runs in float32, eval mode, under ``torch.inference_mode``.  ``E`` is the
     network's e_hat as a 3x3 float64 matrix; ``epi`` is recomputed in float64 from it for all N
-    inputs (the official ``y_hat`` up to float32 rounding).
+    inputs (the official ``y_hat`` up to float32 rounding).  ``malloc_tuning`` applies
+    :func:`tune_malloc` (about 2x faster on CPU; the process keeps its peak heap).
     """
 
-    def __init__(self, weights: str | VSFormer = "default", device: str = "cpu") -> None:
+    def __init__(
+        self, weights: str | VSFormer = "default", device: str = "cpu", malloc_tuning: bool = True
+    ) -> None:
+        if malloc_tuning:
+            tune_malloc()
         if device == "cuda" and not torch.cuda.is_available():
             raise VsmatchError("device 'cuda' requested but CUDA is not available")
         self.device = torch.device(device)
