@@ -444,6 +444,8 @@ def export_onnx_cmd(weights: str, out_file: Path, opset: int, check_sizes: str, 
     if quiet:
         return
     console = Console()
+    if not console.is_terminal:
+        console = Console(width=120)
     console.print(f"wrote {rep.path}: {rep.size_bytes / 2**20:.1f} MiB ({rep.size_bytes:,} bytes), "
                   f"opset {rep.opset}, {rep.variant} VSFormer, weights {rep.weights}, "
                   f"exported in {rep.export_seconds:.0f} s")
@@ -459,6 +461,17 @@ def export_onnx_cmd(weights: str, out_file: Path, opset: int, check_sizes: str, 
     console.print(t)
     console.print("replayed: PyTorch rerun with the graph's kNN and pruning decisions; every "
                   "decision was within float32 margins of PyTorch's own. check passed.")
+
+
+@main.command("weights", add_help_option=False,
+              context_settings={"ignore_unknown_options": True, "allow_interspersed_args": False})
+@click.argument("args", nargs=-1, type=click.UNPROCESSED)
+@click.pass_context
+def weights_cmd(ctx: click.Context, args: tuple[str, ...]) -> None:
+    """Convert / inspect / verify VSFormer weights (= python -m weights_tools ...; see --help)."""
+    from weights_tools.__main__ import main as weights_main
+
+    ctx.exit(weights_main(list(args)))
 
 
 if __name__ == "__main__":

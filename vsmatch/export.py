@@ -68,6 +68,7 @@ __all__ = [
     "sample_input",
     "torch_outputs",
     "decision_violation",
+    "float32_margins",
     "compare",
     "reductions_as_matmul",
     "ExportCheck",
@@ -85,10 +86,6 @@ OPSETS = range(18, 24)  # what torch 2.13's exporter writes and onnxruntime 1.32
 CHECK_SIZES = (2000, 1500)
 #: max |difference| of scores and of E (up to sign) with the graph's decisions replayed
 TOLERANCE = 1e-3
-#: how far a graph decision may be from PyTorch's choice, in PyTorch's own scores (kNN: negative
-#: squared feature distances, pruning: logits).  Float32 kernels differ by ~1e-6 relative; the
-#: iteration-2 features of the official random weights amplify that ~100x (FIXTURES.md).
-MARGINS = {"knn_it1": 1e-3, "idx_prune1": 1e-3, "knn_it2": 5e-2, "idx_prune2": 2e-2}
 
 
 # ----------------------------------------------------------------------------- the graph
@@ -206,25 +203,25 @@ def sample_input(n: int, seed: int = 0, inlier_ratio: float = 0.3) -> tuple[np.n
 
 def torch_outputs(net: nn.Module, x: np.ndarray, image0: np.ndarray, image1: np.ndarray,
                   inject: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
-    """``OUTPUT_NAMES`` from PyTorch (net as given: eigh unless its solver was switched), plus
-    ``w1_it1``, ``w1_it2``, ``emb_it1``, ``emb_it2`` for the margin checks.  ``inject`` replays
-    discrete decisions (graph outputs, batch dimension added here)."""
+    """``OUTPUT_NAMES`` from PyTorch (net as given: eigh unless its solver was switched; float32
+    or float64 as its parameters), plus ``w1_it1``, ``w1_it2``, ``emb_it1``, ``emb_it2`` for the
+    margin checks.  ``inject`` replays discrete decisions (graph outputs, no batch dimension)."""
+    dtype = next(net.parameters()).dtype
     inj = None if inject is None else {k: torch.from_numpy(np.asarray(inject[k]))[None] for k in DECISIONS}
+    args = [torch.from_numpy(np.asarray(a)).to(dtype) for a in (x, image0, image1)]
     with torch.inference_mode():
-        out = net(torch.from_numpy(x), torch.from_numpy(image0), torch.from_numpy(image1),
-                  inject=inj, intermediates=True)
+        out = net(*args, inject=inj, intermediates=True)
         res = {k: v.numpy() for k, v in zip(OUTPUT_NAMES, graph_outputs(out))}
         res.update(w1_it1=out["logits"][1][0].numpy(), w1_it2=out["logits"][3][0].numpy(),
                    emb_it1=out["emb_it1"][0].numpy(), emb_it2=out["emb_it2"][0].numpy())
     return res
 
 
-def _topk_violation(scores: np.ndarray, chosen: np.ndarray) -> float:
+def _topk_violation(scores: np.ndarray, chosen: np.ndarray) -> np.ndarray:
     """How far ``chosen`` (rows of k indices, best first) is from the descending top-k of
-    ``scores`` (rows), in score units: 0 when it is exactly a valid top-k in a valid order.
-
-    Per row: max(best score left out - worst score taken, 0) and every increase along the
-    chosen order.  A swap of two near-equal scores gives their (tiny) difference.
+    ``scores`` (rows), in score units, per row: 0 where it is exactly a valid top-k in a valid
+    order.  Per row: max(best score left out - worst score taken, 0) and every increase along
+    the chosen order.  A swap of two near-equal scores gives their (tiny) difference.
     """
     s = np.atleast_2d(scores).astype(np.float64)
     c = np.atleast_2d(chosen)
@@ -234,29 +231,50 @@ def _topk_violation(scores: np.ndarray, chosen: np.ndarray) -> float:
     left_out = rest.max(axis=1) if rest.shape[1] > c.shape[1] else np.full(len(s), -np.inf)
     v_set = np.maximum(left_out - taken.min(axis=1), 0.0)
     v_ord = np.maximum(np.diff(taken, axis=1), 0.0).max(axis=1) if c.shape[1] > 1 else 0.0
-    return float(np.max(np.maximum(v_set, v_ord)))
+    return np.maximum(v_set, v_ord)
 
 
 def _knn_scores(f: np.ndarray) -> np.ndarray:
-    """The official kNN score (negative squared distance, ``context.knn_indices``) in float64."""
-    f = f.astype(np.float64)
+    """The official kNN score (``context.knn_indices``: (-|f_j|^2 + 2 f_i.f_j) - |f_i|^2) in
+    f's own precision, so a float32 embedding gives the score float32 PyTorch ranks by."""
     sq = (f * f).sum(1)
-    return -sq[None, :] + 2 * f @ f.T - sq[:, None]
+    return (-sq[None, :] + 2 * (f @ f.T)) - sq[:, None]
 
 
-def decision_violation(graph: dict[str, np.ndarray], replay: dict[str, np.ndarray]) -> dict[str, float]:
-    """Per discrete decision, how far the graph's choice is from PyTorch's (score units).
+def _decision_scores(out: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The scores each discrete decision ranks (the kept order: the final probabilities)."""
+    return {"knn_it1": _knn_scores(out["emb_it1"]), "idx_prune1": out["w1_it1"][None],
+            "knn_it2": _knn_scores(out["emb_it2"]), "idx_prune2": out["w1_it2"][None],
+            "kept": out["scores"][None]}
+
+
+def decision_violation(graph: dict[str, np.ndarray], replay: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Per discrete decision and row (kNN: one per point), how far the graph's choice is from
+    PyTorch's, in score units.
 
     ``replay`` is :func:`torch_outputs` with the graph's decisions injected, so each decision is
     judged on PyTorch's scores computed from the same upstream decisions: kNN rows on the
-    embeddings, prunings on the w1 logits.  0 means PyTorch would have chosen the same.
+    embeddings, prunings on the w1 logits, the order of ``kept`` on the final scores.  0 means
+    PyTorch would have chosen exactly the same.
     """
-    return {
-        "knn_it1": _topk_violation(_knn_scores(replay["emb_it1"]), graph["knn_it1"]),
-        "idx_prune1": _topk_violation(replay["w1_it1"][None], graph["idx_prune1"][None]),
-        "knn_it2": _topk_violation(_knn_scores(replay["emb_it2"]), graph["knn_it2"]),
-        "idx_prune2": _topk_violation(replay["w1_it2"][None], graph["idx_prune2"][None]),
-    }
+    sc = _decision_scores(replay)
+    chosen = {"knn_it1": graph["knn_it1"], "idx_prune1": graph["idx_prune1"][None],
+              "knn_it2": graph["knn_it2"], "idx_prune2": graph["idx_prune2"][None]}
+    v = {k: _topk_violation(sc[k], c) for k, c in chosen.items()}
+    # kept: only its order is a decision of its own (the set is idx_prune2's).
+    taken = sc["kept"][0][graph["kept"]].astype(np.float64)
+    v["kept"] = np.array([np.maximum(np.diff(taken), 0.0).max() if len(taken) > 1 else 0.0])
+    return v
+
+
+def float32_margins(replay32: dict[str, np.ndarray], replay64: dict[str, np.ndarray],
+                    factor: float = 4.0) -> dict[str, np.ndarray]:
+    """How much float32 rounding moves each decision's scores, per row: ``factor`` x the max
+    |float32 - float64| of PyTorch's own scores in that row, with the same decisions replayed.
+    A float32 graph (other kernels, other summation orders) errs by about as much again, so a
+    decision within this margin of PyTorch's is one float32 cannot resolve."""
+    a, b = _decision_scores(replay32), _decision_scores(replay64)
+    return {k: factor * np.abs(a[k].astype(np.float64) - b[k]).max(axis=1) + 1e-9 for k in a}
 
 
 def _e_diff(a: np.ndarray, b: np.ndarray) -> float:
@@ -287,7 +305,10 @@ class ExportCheck:
     replay_E_max_diff: float
     replay_epi_max_rel_diff: float
     graph_epi_max_rel_diff: float  # the graph's epi vs float64 numpy from the graph's E
+    #: per decision: max over rows of (graph choice vs PyTorch's) in score units, and of that
+    #: divided by the row's float32 margin (<= 1: within float32 noise)
     decision_violation: dict[str, float] = field(default_factory=dict)
+    decision_margin_ratio: dict[str, float] = field(default_factory=dict)
     decisions_identical: dict[str, bool] = field(default_factory=dict)
     failures: list[str] = field(default_factory=list)
 
@@ -295,16 +316,25 @@ class ExportCheck:
     def passed(self) -> bool:
         return not self.failures
 
+    @property
+    def all_decisions_identical(self) -> bool:
+        return all(self.decisions_identical.values())
+
 
 def compare(graph: dict[str, np.ndarray], net: nn.Module, x: np.ndarray, image0: np.ndarray,
-            image1: np.ndarray, tolerance: float = TOLERANCE,
-            margins: dict[str, float] | None = None) -> ExportCheck:
-    """Check one onnxruntime result ``graph`` against PyTorch's inference path ``net`` (eigh)."""
-    margins = dict(MARGINS if margins is None else margins)
+            image1: np.ndarray, tolerance: float = TOLERANCE, net64: nn.Module | None = None) -> ExportCheck:
+    """Check one onnxruntime result ``graph`` against PyTorch's inference path ``net`` (eigh).
+
+    ``net64``: the same network in float64 (default: a copy of ``net``), whose replay measures
+    the float32 margins of the decisions (:func:`float32_margins`).
+    """
     n = x.shape[1]
     own = torch_outputs(net, x, image0, image1)
     rep = torch_outputs(net, x, image0, image1, inject=graph)
+    net64 = net64 if net64 is not None else copy.deepcopy(net).double()
+    margins = float32_margins(rep, torch_outputs(net64, x, image0, image1, inject=graph))
     viol = decision_violation(graph, rep)
+    ratio = {k: float((viol[k] / margins[k]).max()) for k in viol}
     chk = ExportCheck(
         n=n, kept=len(graph["kept"]), pruned1=len(graph["idx_prune1"]),
         kept_identical=bool(np.array_equal(graph["kept"], own["kept"])),
@@ -316,15 +346,17 @@ def compare(graph: dict[str, np.ndarray], net: nn.Module, x: np.ndarray, image0:
         replay_E_max_diff=_e_diff(graph["E"], rep["E"]),
         replay_epi_max_rel_diff=_epi_rel(graph["epi"], rep["epi"]),
         graph_epi_max_rel_diff=_epi_rel(graph["epi"], epipolar_distance(x[0, :, :2], x[0, :, 2:], graph["E"])),
-        decision_violation=viol,
-        decisions_identical={k: bool(np.array_equal(graph[k], own[k])) for k in DECISIONS},
+        decision_violation={k: float(v.max()) for k, v in viol.items()},
+        decision_margin_ratio=ratio,
+        decisions_identical={k: bool(np.array_equal(graph[k], own[k])) for k in (*DECISIONS, "kept")},
     )
     n1, n2 = n // 2, n // 2 // 2
     if chk.pruned1 != n1 or chk.kept != n2:
         chk.failures.append(f"N={n}: pruning kept {chk.pruned1} then {chk.kept}, expected {n1} then {n2}")
-    for k, v in viol.items():
-        if not v <= margins[k]:
-            chk.failures.append(f"N={n}: {k} differs from PyTorch's choice by {v:.2e} (> {margins[k]:.0e})")
+    for k, r in ratio.items():
+        if not r <= 1.0:
+            chk.failures.append(f"N={n}: {k} differs from PyTorch's choice by {r:.1f}x its float32 "
+                                f"margin ({chk.decision_violation[k]:.2e} in score units)")
     if not chk.replay_scores_max_diff <= tolerance:
         chk.failures.append(f"N={n}: scores differ by {chk.replay_scores_max_diff:.2e} (> {tolerance:.0e})")
     if not chk.replay_E_max_diff <= tolerance:
@@ -580,9 +612,11 @@ def export_onnx(
 
         sess = OnnxPruner(tmp)
         checks = []
+        net64 = copy.deepcopy(net).double()
         for n in check_sizes:
             x, i0, i1 = sample_input(n, seed=1)
-            checks.append(compare(sess.run_graph(x, i0, i1), net, x, i0, i1, tolerance=tolerance))
+            checks.append(compare(sess.run_graph(x, i0, i1), net, x, i0, i1, tolerance=tolerance,
+                                  net64=net64))
         failures = [f for c in checks for f in c.failures]
         if failures:
             raise VsmatchError("ONNX export check failed: " + "; ".join(failures))
