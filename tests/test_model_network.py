@@ -252,3 +252,20 @@ def test_cuda_matches_cpu(net):
     with torch.inference_mode():
         o = copy.deepcopy(net).cuda()(x.float().cuda(), i1.float().cuda(), i2.float().cuda())
     assert o["e_hat"].is_cuda and torch.isfinite(o["e_hat"]).all()
+
+
+@pytest.mark.slow
+def test_model_speed_bench_runs(repo_root):
+    """bench/model_speed.py end to end on a tiny N (figures not asserted: wall time is noise)."""
+    import json
+    import subprocess
+    import sys
+
+    r = subprocess.run(
+        [sys.executable, str(repo_root / "bench" / "model_speed.py"), "--sizes", "64", "--repeats", "1"],
+        capture_output=True, text=True, timeout=600, cwd=str(repo_root),
+    )
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    row = summary["results"][0]
+    assert row["N"] == 64 and row["gflop"] > 0 and row["peak_rss_mb"] > 0 and row["speedup_vs_reference"] > 0

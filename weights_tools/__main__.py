@@ -34,8 +34,12 @@ def _count(sd) -> int:
 def _cmd_inspect(args: argparse.Namespace) -> int:
     from .convert import OFFICIAL_PARAMS, convert_state_dict, detect_variant, file_sha256, read_official
 
+    from vsmatch.errors import WeightsError
+
     path = Path(args.file)
-    print(f"file:       {path} ({path.stat().st_size:,} bytes, sha256 {file_sha256(path)[:16]}...)" if path.is_file() else f"file: {path}")
+    if not path.is_file():
+        raise WeightsError(f"weights file not found: {path}")
+    print(f"file:       {path} ({path.stat().st_size:,} bytes, sha256 {file_sha256(path)[:16]}...)")
     if path.suffix == ".safetensors":
         from vsmatch.model.vsformer import build_from_state_dict, config_from_metadata, read_safetensors
 
