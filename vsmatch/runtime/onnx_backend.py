@@ -91,8 +91,9 @@ class OnnxPruner:
             if not ok:
                 want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
                 raise WeightsError(
-                    f"ONNX graph {p}: input {name!r} is {arg.type} {list(arg.shape)}, expected "
-                    f"float32 {want}"
+                    f"ONNX graph {p} does not fit the vsmatch pruner: input {name!r} is "
+                    f"{arg.type} {list(arg.shape)}, expected float32 {want} (export it with "
+                    "vsmatch export-onnx)"
                 )
         outs = {o.name for o in self.session.get_outputs()}
         missing = [o for o in REQUIRED_OUTPUTS if o not in outs]
