@@ -15,7 +15,14 @@ are file paths or (H, W, 3) uint8 RGB arrays (convert ``cv2.imread`` output with
 """
 from __future__ import annotations
 
-from typing import Any
+import os
+
+# OpenMP threads that spin while waiting starve every other process on a small shared machine
+# (measured: a pair at N=2000 took 1.5-6 s instead of 0.35 s with two spinning threads).
+# Only effective before torch is first imported, hence here, before anything else.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from typing import Any  # noqa: E402
 
 import cv2
 import numpy as np
