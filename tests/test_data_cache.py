@@ -193,3 +193,19 @@ def test_build_real_strecha_pair_labels(shared_data, tmp_path):
     from vsmatch.features import load_image, model_image
 
     np.testing.assert_array_equal(it["img0"], model_image(load_image(root / p.name0)))
+
+
+def test_cli_dataset_build_and_synth(shared_data, tmp_path):
+    from conftest import run_cli
+
+    root = shared_data / "strecha"
+    p = run_cli("dataset", "build", root / "pairs_gt.txt", "--root", root, "--out", tmp_path / "e.h5",
+                "--include", r"^entry-P10/images/000[12]\.jpg$")
+    assert p.returncode == 0, p.stderr
+    assert "1 pairs" in p.stdout and len(PairCache.open(tmp_path / "e.h5")) == 1
+    p = run_cli("dataset", "synth", "--out", tmp_path / "s.h5", "--pairs", "1", "--seed", "3")
+    assert p.returncode == 0, p.stderr
+    assert len(PairCache.open(tmp_path / "s.h5")) == 1
+    p = run_cli("dataset", "build", root / "pairs_gt.txt", "--root", root, "--out", tmp_path / "x.h5",
+                "--include", "no-such-scene")
+    assert p.returncode == 2 and p.stderr.startswith("error:") and len(p.stderr.splitlines()) == 1
