@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 from pathlib import Path
 from types import SimpleNamespace
@@ -47,10 +48,15 @@ def exported(tmp_path_factory) -> SimpleNamespace:
     from vsmatch.model import load
     from vsmatch.runtime.onnx_backend import OnnxPruner
 
-    out = tmp_path_factory.mktemp("onnx_default") / "vsformer.onnx"
-    label = "default" if WEIGHTS == DEFAULT_WEIGHTS else str(WEIGHTS)
-    rep = export_onnx(label, out, check_sizes=(2000, 1500))  # raises if its own check fails
-    return SimpleNamespace(onnx=out, report=rep, weights=label, net=load(label), pruner=OnnxPruner(out))
+    d = tmp_path_factory.mktemp("onnx_default")
+    # A snapshot: training may replace the shipped file while these tests run, and the graph
+    # and the PyTorch reference must hold the same weights.
+    weights = d / "weights.safetensors"
+    shutil.copyfile(WEIGHTS, weights)
+    out = d / "vsformer.onnx"
+    rep = export_onnx(weights, out, check_sizes=(2000, 1500))  # raises if its own check fails
+    return SimpleNamespace(onnx=out, report=rep, weights=str(weights), net=load(weights),
+                           pruner=OnnxPruner(out))
 
 
 def _strict(chk) -> None:
@@ -66,10 +72,12 @@ def test_export_check_passed(exported) -> None:
     rep = exported.report
     assert [c.n for c in rep.checks] == [2000, 1500] and all(c.passed for c in rep.checks)
     assert [(c.pruned1, c.kept) for c in rep.checks] == [(1000, 500), (750, 375)]
+    for c in rep.checks:
+        _strict(c)
     assert rep.size_bytes == exported.onnx.stat().st_size > 1_000_000
 
 
-@pytest.mark.parametrize("n", [2000, 1500, 517, 64])
+@pytest.mark.parametrize("n", [517, 64])  # 2000 and 1500: the export's own check above
 def test_parity_synthetic(exported, n: int) -> None:
     x, i0, i1 = sample_input(n, seed=11)
     _strict(compare(exported.pruner.run_graph(x, i0, i1), exported.net, x, i0, i1))

@@ -12,7 +12,6 @@ import torch
 from vsmatch.export import (
     DECISIONS,
     compare,
-    decision_violation,
     export_ready,
     graph_outputs,
     reductions_as_matmul,

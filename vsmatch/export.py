@@ -54,7 +54,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from vsmatch.errors import InputError, VsmatchError, WeightsError
+from vsmatch.errors import InputError, VsmatchError
 from vsmatch.geometry import JACOBI_SWEEPS, epipolar_distance
 
 __all__ = [
@@ -84,6 +84,8 @@ DECISIONS = ("knn_it1", "idx_prune1", "knn_it2", "idx_prune2")
 DEFAULT_OPSET = 18
 OPSETS = range(18, 24)  # what torch 2.13's exporter writes and onnxruntime 1.32 runs
 CHECK_SIZES = (2000, 1500)
+#: N of the sample the graph is traced with (any N works: N is a symbolic dimension)
+TRACE_N = 2000
 #: max |difference| of scores and of E (up to sign) with the graph's decisions replayed
 TOLERANCE = 1e-3
 
@@ -488,14 +490,14 @@ class ExportReport:
 
 def _load_net(weights: str | Path | nn.Module) -> tuple[nn.Module, str, str]:
     """(net, label, sha256 of the file or '')."""
+    import hashlib
+
     from vsmatch.model import DEFAULT_WEIGHTS, load
 
     if isinstance(weights, nn.Module):
         return weights.float().eval(), "<in-memory VSFormer>", ""
-    net = load(weights)
+    net = load(weights)  # WeightsError (one line) for a missing or unusable file
     path = DEFAULT_WEIGHTS if str(weights) == "default" else Path(weights)
-    import hashlib
-
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         for block in iter(lambda: fh.read(1 << 20), b""):
@@ -573,7 +575,7 @@ def export_onnx(
         raise InputError(f"check sizes must be >= {MIN_POINTS}")
     net, label, sha = _load_net(weights)
     t0 = time.perf_counter()
-    model = _trace(net, opset, max(check_sizes), verbose)
+    model = _trace(net, opset, TRACE_N, verbose)
     n_rewritten = reductions_as_matmul(model) if optimize else 0
     export_s = time.perf_counter() - t0
 
