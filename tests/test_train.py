@@ -139,3 +139,11 @@ def test_ddp_two_processes_gloo_identical_weights(tiny_cache, tmp_path):
     assert st["step"] == 2
     # The global batch is 2 (1 per rank): lr follows the official rule for it.
     assert float(_rows(out / "log.csv")[0]["lr"]) == pytest.approx(1e-3 * 2 / 32)
+
+
+def test_max_minutes_stops_and_saves_a_resumable_state(tiny_cache, tmp_path):
+    s = train(_cfg(tiny_cache, tmp_path / "t", steps=50, max_minutes=1e-6))
+    assert s["step"] == 1
+    assert load_state(tmp_path / "t" / "state.pt")["step"] == 1
+    s = train(_cfg(tiny_cache, tmp_path / "t", steps=2), resume=True)
+    assert s["step"] == 2 and len(_rows(tmp_path / "t" / "log.csv")) == 2

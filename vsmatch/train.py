@@ -366,7 +366,8 @@ def train(cfg: TrainConfig, resume: bool = False, console: Any = None) -> dict[s
         if not torch.cuda.is_available():
             raise VsmatchError("--device cuda given but CUDA is not available")
         device = f"cuda:{local}" if distributed and device == "cuda" else device
-        torch.cuda.set_device(torch.device(device))
+        if torch.device(device).index is not None:  # "cuda" alone: the current device
+            torch.cuda.set_device(torch.device(device))
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     if distributed and not dist.is_initialized():
