@@ -209,3 +209,19 @@ def test_cli_dataset_build_and_synth(shared_data, tmp_path):
     p = run_cli("dataset", "build", root / "pairs_gt.txt", "--root", root, "--out", tmp_path / "x.h5",
                 "--include", "no-such-scene")
     assert p.returncode == 2 and p.stderr.startswith("error:") and len(p.stderr.splitlines()) == 1
+
+
+def test_build_real_undistorts_with_the_cameras_header(shared_data, tmp_path):
+    """fox_pseudo_gt's images are distorted (cameras.txt header): the builder undistorts, which
+    brings the likely-correct matches closer to the ground-truth epipolar geometry."""
+    root = shared_data / "fox_pseudo_gt"
+    (tmp_path / "plain.txt").write_text("# no distortion noted\n")
+    kw = dict(include=r"images/00(01|07)\.jpg$", feature_cache=tmp_path / "f")
+    p_dist, n, _ = build_real(root / "pairs_gt.txt", root, tmp_path / "d.h5", **kw)
+    p_plain, _, _ = build_real(root / "pairs_gt.txt", root, tmp_path / "p.h5",
+                               cameras=tmp_path / "plain.txt", **kw)
+    d, pl = PairCache.open(p_dist), PairCache.open(p_plain)
+    assert n == 1 and "distortion=[0.0578421" in d.source and "distortion=None" in pl.source
+    good = d.ratios < 0.8  # Lowe-consistent matches: mostly correct
+    assert np.median(d.ys[good]) < np.median(pl.ys[good])
+    assert not np.allclose(d.xs, pl.xs)
