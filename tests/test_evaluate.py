@@ -294,3 +294,19 @@ def test_network_methods_run_through_the_pruner(shared_data: Path) -> None:
         assert 0 < row["num_inliers"] <= recs[0]["num_matches"] // (1 if m == "vsformer" else 4)
     with pytest.raises(InputError):
         run_eval(pairs, root, EvalSettings(methods=methods), pruner=_ClassicPruner(), workers=2)
+
+
+def test_network_results_do_not_depend_on_workers(shared_data: Path) -> None:
+    """The shipped network on two KITTI pairs: 2 worker processes give the 1-process numbers
+    exactly (the torch thread count is fixed by settings.threads, not by the worker count)."""
+    root = shared_data / "kitti"
+    pairs = read_pairs(root / "pairs_gt.txt")[:2]
+    settings = EvalSettings(methods=["vsformer", "vsformer+magsac"])
+    one = run_eval(pairs, root, settings, workers=1, progress=False)
+    two = run_eval(pairs, root, settings, workers=2, progress=False)
+    for a, b in zip(one, two):
+        for m in settings.methods:
+            ra, rb = a["methods"][m], b["methods"][m]
+            assert ra["failure"] is None and ra["err_R"] is not None
+            for k in ("err_R", "err_t", "num_inliers", "precision", "recall"):
+                assert ra[k] == rb[k], (m, k, ra[k], rb[k])

@@ -205,6 +205,9 @@ def _print_result(res, errors: dict | None) -> None:
 @click.option("--max-pairs", default=None, type=int, help="Stop after N pairs (after --every).")
 @click.option("--workers", default=1, show_default=True, type=int,
               help="Processes (each loads the model once); results equal --workers 1.")
+@click.option("--threads", default=1, show_default=True, type=int,
+              help="torch threads per process for the network (its E changes in the last "
+                   "digits with this, never with --workers).")
 @click.option("--cache-dir", type=click.Path(path_type=Path), default=None,
               help="Keep SIFT features on disk between runs (.npz per image).")
 @click.option("--json", "json_out", type=click.Path(path_type=Path), default=None,
@@ -213,7 +216,7 @@ def _print_result(res, errors: dict | None) -> None:
 def eval_cmd(pairs_file: Path, root: Path, methods: str, weights: str, backend: str,
              onnx_file: Path | None, device: str, threshold: float, cameras: Path | None,
              pair_filter: str | None, every: int, max_pairs: int | None, workers: int,
-             cache_dir: Path | None, json_out: Path | None, quiet: bool) -> None:
+             threads: int, cache_dir: Path | None, json_out: Path | None, quiet: bool) -> None:
     """Evaluate methods on a pairs file with ground truth (AUC, mAP, errors, P/R/F, time)."""
     from rich.console import Console
 
@@ -225,7 +228,7 @@ def eval_cmd(pairs_file: Path, root: Path, methods: str, weights: str, backend: 
     report = ev.evaluate_file(
         pairs_file, root, method_list, weights=weights, backend=backend, device=device,
         onnx=onnx_file, threshold=threshold, cameras=cameras, pair_filter=pair_filter,
-        every=every, max_pairs=max_pairs, workers=workers, cache_dir=cache_dir,
+        every=every, max_pairs=max_pairs, workers=workers, threads=threads, cache_dir=cache_dir,
         progress=not quiet, console=err_console,
     )
     if json_out is not None:

@@ -187,6 +187,11 @@ class EvalSettings:
     onnx: str | None = None  # ONNX graph for backend "onnx"
     threshold: float = 1.0
     dist: list[float] | None = None  # OpenCV distortion shared by all images of the folder
+    # torch intra-op threads of every process that runs the network. The network's float32
+    # reductions (and so its E) change in the last digits with the thread count, so it is
+    # fixed here, independent of the number of workers: --workers N then gives exactly the
+    # --workers 1 numbers. Classic methods and SIFT do not depend on it.
+    threads: int = 1
     cache_dir: str | None = None  # FeatureCache's on-disk cache (None: in memory only)
 
 
@@ -384,17 +389,14 @@ def _validate_pairs(pairs: Sequence[PairInfo]) -> None:
 _WORKER: PairEvaluator | None = None
 
 
-def _worker_init(root: str, settings: EvalSettings, threads: int) -> None:
-    # Each worker builds its own cache and loads the model once; threads are split between the
-    # workers so N processes do not oversubscribe the cores.
+def _worker_init(root: str, settings: EvalSettings) -> None:
+    # Each worker builds its own cache and loads the model once (WorkerPool has already split
+    # OpenCV's threads between the workers; torch gets the fixed settings.threads).
     global _WORKER
-    import cv2
-
-    cv2.setNumThreads(threads)
     if needs_network(settings.methods):
         import torch
 
-        torch.set_num_threads(threads)
+        torch.set_num_threads(settings.threads)
     _WORKER = PairEvaluator(root, settings)
 
 
@@ -423,6 +425,8 @@ def run_eval(
     _validate_pairs(pairs)
     if workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
+    if settings.threads < 1:
+        raise InputError(f"--threads must be >= 1, got {settings.threads}")
     if pruner is not None and workers > 1:
         raise InputError("a pruner object can only be used with workers=1")
     workers = min(workers, len(pairs))
@@ -436,19 +440,28 @@ def run_eval(
     with bar:
         task = bar.add_task("eval", total=len(pairs))
         if workers == 1:
-            evaluator = PairEvaluator(root, settings, pruner=pruner)
-            for i, pair in enumerate(pairs):
-                records[i] = evaluate_pair(evaluator, pair)
-                bar.advance(task)
+            restore = None
+            if needs_network(settings.methods):
+                import torch
+
+                restore = torch.get_num_threads()
+                torch.set_num_threads(settings.threads)
+            try:
+                evaluator = PairEvaluator(root, settings, pruner=pruner)
+                for i, pair in enumerate(pairs):
+                    records[i] = evaluate_pair(evaluator, pair)
+                    bar.advance(task)
+            finally:
+                if restore is not None:
+                    torch.set_num_threads(restore)
         else:
             # The shared worker machinery (spawned processes, threads split, an initializer
             # that fails -- e.g. missing weights -- raised here instead of respawning forever).
-            from vsmatch.parallel import WorkerPool, threads_per_worker
+            from vsmatch.parallel import WorkerPool
 
-            threads = threads_per_worker(workers)
             # Chunks of consecutive pairs share images; small enough to keep the bar moving.
             chunk = max(1, min(8, len(pairs) // (workers * 4)))
-            with WorkerPool(workers, _worker_init, (str(root), settings, threads)) as pool:
+            with WorkerPool(workers, _worker_init, (str(root), settings)) as pool:
                 for idx, rec in pool.imap_unordered(_worker_run, list(enumerate(pairs)), chunksize=chunk):
                     records[idx] = rec
                     bar.advance(task)
@@ -471,6 +484,7 @@ def build_report(
             "weights": settings.weights if needs_network(settings.methods) else None,
             "backend": settings.backend if needs_network(settings.methods) else None,
             "onnx": settings.onnx if needs_network(settings.methods) else None,
+            "threads": settings.threads if needs_network(settings.methods) else None,
             "threshold_px": settings.threshold,
             "dist": settings.dist,
             "gt_epi_threshold": GT_EPI_THRESHOLD,
@@ -598,6 +612,7 @@ def evaluate_file(
     every: int = 1,
     max_pairs: int | None = None,
     workers: int = 1,
+    threads: int = 1,
     cache_dir: str | Path | None = None,
     progress: bool = True,
     console=None,
@@ -611,7 +626,7 @@ def evaluate_file(
     pairs = select_pairs(read_pairs(pairs_file), pair_filter, every, max_pairs)
     settings = EvalSettings(
         methods=list(methods), weights=str(weights), backend=backend, device=device,
-        onnx=None if onnx is None else str(onnx), threshold=threshold,
+        onnx=None if onnx is None else str(onnx), threshold=threshold, threads=threads,
         dist=resolve_distortion(pairs_file, root, cameras),
         cache_dir=None if cache_dir is None else str(cache_dir),
     )
