@@ -74,3 +74,11 @@ def test_eval_errors_are_one_line(tmp_path: Path, shared_data: Path) -> None:
         assert proc.returncode == 2, (args, proc.stderr)
         err = proc.stderr.strip()
         assert err.startswith("error: ") and words in err and "\n" not in err, err
+
+
+def test_cli_default_methods_are_the_evaluate_defaults() -> None:
+    from vsmatch.cli import eval_cmd
+    from vsmatch.evaluate import DEFAULT_METHODS
+
+    opt = next(p for p in eval_cmd.params if p.name == "methods")
+    assert opt.default == ",".join(DEFAULT_METHODS)

@@ -188,6 +188,7 @@ def _print_result(res, errors: dict | None) -> None:
 @click.option("--root", required=True, type=click.Path(path_type=Path),
               help="Folder the image names in PAIRS_FILE are relative to.")
 @click.option("--methods", default="ransac,magsac,poselib,ratio+magsac", show_default=True,
+              # = ",".join(evaluate.DEFAULT_METHODS), spelled out to keep the CLI import light
               help="Comma-separated methods, all run on the same NN matches "
                    "(also vsformer, vsformer+ransac, vsformer+poselib, ...).")
 @click.option("--weights", default="default", show_default=True,

@@ -21,9 +21,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
-import tempfile
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -130,8 +128,9 @@ def median_or_inf(values: Iterable[float | None]) -> float:
 # cross process boundaries unchanged.
 
 
-CLASSIC_METHODS: tuple[str, ...] = ("ransac", "magsac", "poselib", "ratio+magsac")
-NETWORK_METHODS: tuple[str, ...] = ("vsformer", "vsformer+ransac", "vsformer+poselib")
+# The classic methods the issue fixes for the table: NN matches + RANSAC / MAGSAC / PoseLib, and
+# the pipeline users already run (Lowe's ratio 0.8, then MAGSAC).
+DEFAULT_METHODS: tuple[str, ...] = ("ransac", "magsac", "poselib", "ratio+magsac")
 REPORT_VERSION = 1
 
 
@@ -150,7 +149,9 @@ def parse_methods(text: str) -> list[str]:
 
 
 def needs_network(methods: Iterable[str]) -> bool:
-    return any(m.startswith("vsformer") for m in methods)
+    from vsmatch.pipeline import is_vsformer
+
+    return any(is_vsformer(m) for m in methods)
 
 
 def select_pairs(
@@ -224,12 +225,7 @@ class PairEvaluator:
         from vsmatch.camera import Camera
         from vsmatch.features import match_nn
 
-        if not pair.has_gt:
-            raise InputError(f"pair {pair.name0} {pair.name1} has no ground truth (K, T_0to1)")
-        if pair.rot0 or pair.rot1:
-            # SuperGlue's rot rotates image and K by 90-degree steps; none of our data uses it,
-            # and silently ignoring it would give wrong errors.
-            raise InputError(f"pair {pair.name0} {pair.name1}: rotated pairs (rot != 0) are not supported")
+        # (run_eval has checked that every pair has GT and rot0 = rot1 = 0)
         t0 = time.perf_counter()
         f0 = self.cache.get(self.root / pair.name0)
         f1 = self.cache.get(self.root / pair.name1)
@@ -381,6 +377,8 @@ def _validate_pairs(pairs: Sequence[PairInfo]) -> None:
         if not p.has_gt:
             raise InputError(f"pair {p.name0} {p.name1} has no ground truth (K, T_0to1): cannot evaluate")
         if p.rot0 or p.rot1:
+            # SuperGlue's rot turns image and K by 90-degree steps; none of our data uses it,
+            # and silently ignoring it would give wrong errors.
             raise InputError(f"pair {p.name0} {p.name1}: rotated pairs (rot != 0) are not supported")
 
 
@@ -512,18 +510,13 @@ def _jsonable(obj: Any) -> Any:
 
 
 def write_report(report: dict[str, Any], path: str | Path) -> None:
-    """Write strict JSON atomically (temp file in the same folder, then rename)."""
+    """Write strict JSON atomically (the project's temp-file-and-rename writer)."""
+    from vsmatch.viz import write_bytes_atomic
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(_jsonable(report), indent=1, allow_nan=False)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_bytes_atomic(path, (text + "\n").encode("utf-8"))
 
 
 _INF_IF_NULL = ("median_err_R", "median_err_t", "median_err_pose")
