@@ -98,7 +98,7 @@ def test_weighted_eight_point_solvers_agree() -> None:
     a = weighted_eight_point(x, logits)
     b = weighted_eight_point(x, logits, solver="jacobi")
     for i in range(3):
-        assert _esign(a[i], b[i]) < 1e-5  # float32 XwX: eigh's own float32 error dominates
+        assert _esign(a[i], b[i]) < 1e-9  # both solve the float64 system
     assert torch.allclose(b.norm(dim=1), torch.ones(3), atol=1e-6)
     with pytest.raises(ValueError, match="unknown eigen solver"):
         weighted_eight_point(x, logits, solver="svd")

@@ -52,19 +52,26 @@ def weighted_eight_point(x: Tensor, logits: Tensor, solver: str = "eigh") -> Ten
     (upper triangle, as torch.symeig's default; sign arbitrary), with no rank-2 projection.
     solver: "eigh" (LAPACK, the inference path) or "jacobi" (:func:`smallest_eigenvector_jacobi`,
     plain tensor ops: ``torch.linalg.eigh`` has no ONNX operator, so exported graphs use it).
+
+    The weights, the 9 x 9 system and its solve are float64 whatever the input precision
+    (e_hat is returned in x's dtype).  The two smallest eigenvalues can be ~1e-6 of the largest
+    (a weakly separated inlier set, seen on a real pair with early-training weights); float32
+    rounding of X^T W X alone then moved e_hat by 3e-3 and the pose by 0.2 degrees, while
+    float64 costs nothing at this size (N2 x 9).
     """
-    w = torch.sigmoid(logits[:, 0]) * torch.exp(logits[:, 1])
+    if solver not in ("eigh", "jacobi"):
+        raise ValueError(f"unknown eigen solver {solver!r} (expected 'eigh' or 'jacobi')")
+    lg = logits.to(torch.float64)
+    w = torch.sigmoid(lg[:, 0]) * torch.exp(lg[:, 1])
     w = w / (w.sum(dim=-1, keepdim=True) + 1e-5)
-    X = eight_point_design(x)
+    X = eight_point_design(x.to(torch.float64))
     XwX = X.transpose(1, 2) @ (w.unsqueeze(-1) * X)
     if solver == "jacobi":
         e = smallest_eigenvector_jacobi(XwX)
-    elif solver == "eigh":
+    else:
         _, v = torch.linalg.eigh(XwX, UPLO="U")
         e = v[:, :, 0]
-    else:
-        raise ValueError(f"unknown eigen solver {solver!r} (expected 'eigh' or 'jacobi')")
-    return e / e.norm(dim=1, keepdim=True)
+    return (e / e.norm(dim=1, keepdim=True)).to(x.dtype)
 
 
 JACOBI_SWEEPS = 10
