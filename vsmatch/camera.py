@@ -201,6 +201,20 @@ def _parse_plain(lines: list[str], where: str) -> Camera:
         raise IntrinsicsError(f"{where}: {exc}") from None
 
 
+def _read_lines(p: Path, what: str) -> list[str]:
+    """The non-empty lines of a text file, comments stripped; ``what`` names it in errors."""
+    if not p.is_file():
+        raise IntrinsicsError(f"{what} file not found: {p}")
+    try:
+        text = p.read_text(encoding="utf-8", errors="strict")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise IntrinsicsError(f"cannot read {what} file {p}: {exc}") from None
+    lines = [s for s in (_strip(line) for line in text.splitlines()) if s]
+    if not lines:
+        raise IntrinsicsError(f"{p}: {what} file is empty")
+    return lines
+
+
 def _read_file(path: str | os.PathLike) -> tuple[list[Camera], str]:
     """All cameras in a file, in file order (COLMAP ``#ID`` selection applied)."""
     spec = str(path)
@@ -210,17 +224,9 @@ def _read_file(path: str | os.PathLike) -> tuple[list[Camera], str]:
         base, select = spec.rsplit("#", 1)
         p = Path(base)
     where = str(p)
-    if not p.exists():
-        raise IntrinsicsError(f"intrinsics file not found: {where}")
-    if not p.is_file():
+    if p.exists() and not p.is_file():
         raise IntrinsicsError(f"intrinsics path is not a file: {where}")
-    try:
-        text = p.read_text(encoding="utf-8", errors="strict")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise IntrinsicsError(f"cannot read intrinsics file {where}: {exc}") from None
-    lines = [s for s in (_strip(line) for line in text.splitlines()) if s]
-    if not lines:
-        raise IntrinsicsError(f"{where}: intrinsics file is empty")
+    lines = _read_lines(p, "intrinsics")
     if _is_colmap(lines):
         cams = _parse_colmap(lines, where)
         if select is not None:
@@ -344,15 +350,7 @@ def load_camera_table(path: str | os.PathLike) -> CameraTable:
     """
     p = Path(path)
     where = str(p)
-    if not p.is_file():
-        raise IntrinsicsError(f"cameras file not found: {where}")
-    try:
-        text = p.read_text(encoding="utf-8", errors="strict")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise IntrinsicsError(f"cannot read cameras file {where}: {exc}") from None
-    lines = [s for s in (_strip(line) for line in text.splitlines()) if s]
-    if not lines:
-        raise IntrinsicsError(f"{where}: cameras file is empty")
+    lines = _read_lines(p, "cameras")
     first = lines[0].split()
     if _is_colmap(lines):
         cams = _parse_colmap(lines, where)

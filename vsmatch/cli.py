@@ -54,6 +54,23 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     write_bytes_atomic(path, buf.getvalue())
 
 
+def network_options(command):
+    """The options that choose the network and where it runs (pair, batch, eval)."""
+    for option in reversed((
+        click.option("--weights", default="default", show_default=True,
+                     help="VSFormer weights for the vsformer methods: 'default' or a "
+                          ".safetensors/.pth file."),
+        click.option("--backend", type=click.Choice(["torch", "onnx"]), default="torch",
+                     show_default=True),
+        click.option("--onnx", "onnx_file", type=click.Path(path_type=Path), default=None,
+                     help="ONNX graph for --backend onnx."),
+        click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu",
+                     show_default=True),
+    )):
+        command = option(command)
+    return command
+
+
 def load_pose_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Ground-truth pose file: a 4×4 T_0to1 (16 numbers) or a 3×4 [R | t] (12 numbers).
 
@@ -92,12 +109,7 @@ def load_pose_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
               help="Inlier threshold in pixels (as OpenCV means it).")
 @click.option("--prob", default=0.999, show_default=True, type=float)
 @click.option("--max-iters", default=10000, show_default=True, type=int)
-@click.option("--weights", default="default", show_default=True,
-              help="VSFormer weights: 'default' or a .safetensors/.pth file.")
-@click.option("--backend", type=click.Choice(["torch", "onnx"]), default="torch", show_default=True)
-@click.option("--onnx", "onnx_file", type=click.Path(path_type=Path), default=None,
-              help="ONNX graph for --backend onnx.")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@network_options
 @click.option("--gt", "gt_file", type=click.Path(path_type=Path), default=None,
               help="Ground-truth pose (4x4 T_0to1 or 3x4 R|t) to print the errors against.")
 @click.option("--json", "json_out", type=click.Path(path_type=Path), default=None,
@@ -191,12 +203,7 @@ def _print_result(res, errors: dict | None) -> None:
               # = ",".join(evaluate.DEFAULT_METHODS), spelled out to keep the CLI import light
               help="Comma-separated methods, all run on the same NN matches "
                    "(also vsformer, vsformer+ransac, vsformer+poselib, ...).")
-@click.option("--weights", default="default", show_default=True,
-              help="Network weights for the vsformer methods.")
-@click.option("--backend", type=click.Choice(["torch", "onnx"]), default="torch", show_default=True)
-@click.option("--onnx", "onnx_file", type=click.Path(path_type=Path), default=None,
-              help="ONNX graph for --backend onnx.")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@network_options
 @click.option("--threshold", default=1.0, show_default=True, type=float,
               help="Robust estimators' inlier threshold in pixels.")
 @click.option("--cameras", type=click.Path(path_type=Path), default=None,
@@ -379,11 +386,7 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
               help="Inlier threshold in pixels.")
 @click.option("--prob", default=0.999, show_default=True, type=float)
 @click.option("--max-iters", default=10000, show_default=True, type=int)
-@click.option("--weights", default="default", show_default=True, help="VSFormer weights.")
-@click.option("--backend", type=click.Choice(["torch", "onnx"]), default="torch", show_default=True)
-@click.option("--onnx", "onnx_file", type=click.Path(path_type=Path), default=None,
-              help="ONNX graph for --backend onnx.")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@network_options
 @click.option("--workers", default=1, show_default=True, type=int,
               help="Processes running pairs in parallel (each loads the model once).")
 @click.option("--cache-dir", type=click.Path(path_type=Path), default=None,
