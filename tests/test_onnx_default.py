@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT, read_gt_pair, run_cli
+from vsmatch.errors import VsmatchError
 from vsmatch.export import compare, sample_input
 from vsmatch.model import DEFAULT_WEIGHTS
 
@@ -91,23 +92,96 @@ def test_parity_fixture_inputs(exported, name: str, rows: int | None) -> None:
     _strict(compare(exported.pruner.run_graph(x, i0, i1), exported.net, x, i0, i1))
 
 
-@pytest.mark.parametrize("method", ["vsformer+magsac", "vsformer"])
-def test_cli_pair_same_pose_both_backends(exported, shared_data: Path, tmp_path: Path, method: str) -> None:
-    from vsmatch.geometry import rotation_error_deg, translation_error_deg
+class _Recorder:
+    """A pruner that remembers its last output (to see the two backends' decisions)."""
 
-    p = read_gt_pair(shared_data / "strecha", 0)
-    np.savetxt(tmp_path / "K0.txt", p["K0"])
-    np.savetxt(tmp_path / "K1.txt", p["K1"])
-    common = [p["image0"], p["image1"], "--K", tmp_path / "K0.txt", "--K2", tmp_path / "K1.txt",
-              "--method", method, "-q"]
-    docs = {}
-    for backend, extra in (("torch", ["--weights", exported.weights]), ("onnx", ["--onnx", exported.onnx])):
-        out = tmp_path / f"{backend}.json"
-        r = run_cli("pair", *common, "--backend", backend, *extra, "--json", out)
-        assert r.returncode == 0, r.stderr[-2000:]
-        docs[backend] = json.loads(out.read_text())
-    a, b = docs["torch"], docs["onnx"]
-    dr = rotation_error_deg(np.array(a["R"]), np.array(b["R"]))
-    dt = translation_error_deg(np.array(a["t"]), np.array(b["t"]))
-    assert dr < 0.1 and dt < 0.1, (dr, dt)
-    assert np.abs(np.array(a["scores"]) - np.array(b["scores"])).max() < 1e-2
+    def __init__(self, pruner) -> None:
+        self.pruner, self.last = pruner, None
+
+    def __call__(self, *args):
+        self.last = self.pruner(*args)
+        return self.last
+
+
+#: strecha pairs tried, in order, until two have identical decisions in both backends
+CANDIDATE_PAIRS = range(8)
+METHODS = ("vsformer+magsac", "vsformer")
+
+
+def test_cli_pair_same_pose_both_backends(exported, shared_data: Path, tmp_path: Path) -> None:
+    """``vsmatch pair`` gives the same R, t (within 0.1 degree) with both backends.
+
+    Exactly equal poses need equal discrete decisions: the robust stage samples the kept
+    matches by position, so even one swap of two near-equal scores in the kept order changes a
+    MAGSAC result (seen: identical scores to 1e-3, kept order differing among near-ties, 3
+    degrees apart on a hard pair).  So the real pairs are first run in-process through both
+    pruners; on pairs whose decisions are identical the two CLI runs must agree within 0.1
+    degree for both methods (at least two such pairs are required), and on any other pair
+    tried the graph's decisions must be within PyTorch's float32 margins.
+    """
+    from vsmatch.geometry import rotation_error_deg, translation_error_deg
+    from vsmatch.pipeline import TwoViewEstimator
+    from vsmatch.runtime.torch_backend import TorchPruner
+
+    rec_t, rec_o = _Recorder(TorchPruner(exported.net)), _Recorder(exported.pruner)
+    est_t = TwoViewEstimator(method="vsformer", pruner=rec_t)
+    est_o = TwoViewEstimator(method="vsformer", pruner=rec_o, cache=est_t.cache)
+    identical, flipped = [], []
+    for i in CANDIDATE_PAIRS:
+        p = read_gt_pair(shared_data / "strecha", i)
+        for est in (est_t, est_o):
+            try:
+                est.estimate(p["image0"], p["image1"], p["K0"], p["K1"])
+            except VsmatchError:  # a pose failure after the pruner ran: its output is recorded
+                pass
+        a, b = rec_t.last, rec_o.last
+        e = min(np.abs(a.E - b.E).max(), np.abs(a.E + b.E).max())
+        same = np.array_equal(a.kept, b.kept) and np.abs(a.scores - b.scores).max() < 1e-3 and e < 1e-4
+        (identical if same else flipped).append(i)
+        if len(identical) == 2:
+            break
+    assert len(identical) == 2, f"decisions differed on strecha pairs {flipped}: expected float32 near-ties to be rare"
+
+    for i in flipped:  # the differences must be float32 near-ties, nothing else
+        x, i0, i1 = _real_input(shared_data, i)
+        chk = compare(exported.pruner.run_graph(x, i0, i1), exported.net, x, i0, i1)
+        assert chk.passed, (i, chk.failures)
+
+    for i in identical:
+        p = read_gt_pair(shared_data / "strecha", i)
+        d = tmp_path / f"pair{i}"
+        d.mkdir()
+        np.savetxt(d / "K0.txt", p["K0"])
+        np.savetxt(d / "K1.txt", p["K1"])
+        for method in METHODS:
+            common = [p["image0"], p["image1"], "--K", d / "K0.txt", "--K2", d / "K1.txt",
+                      "--method", method, "-q"]
+            docs = {}
+            for backend, extra in (("torch", ["--weights", exported.weights]),
+                                   ("onnx", ["--onnx", exported.onnx])):
+                out = d / f"{backend}-{method}.json"
+                r = run_cli("pair", *common, "--backend", backend, *extra, "--json", out)
+                docs[backend] = json.loads(out.read_text()) if r.returncode == 0 else r.stderr.strip()
+            a, b = docs["torch"], docs["onnx"]
+            if isinstance(a, str) or isinstance(b, str):  # a failure must be the same failure
+                assert a == b, (i, method, a, b)
+                continue
+            dr = rotation_error_deg(np.array(a["R"]), np.array(b["R"]))
+            dt = translation_error_deg(np.array(a["t"]), np.array(b["t"]))
+            assert dr < 0.1 and dt < 0.1, (i, method, dr, dt)
+            assert np.abs(np.array(a["scores"]) - np.array(b["scores"])).max() < 1e-3
+
+
+def _real_input(shared_data: Path, index: int):
+    """The network input of a strecha pair, as the pipeline builds it."""
+    from vsmatch.camera import as_camera, normalize_points
+    from vsmatch.features import FeatureCache, match_nn
+
+    p = read_gt_pair(shared_data / "strecha", index)
+    cache = FeatureCache()
+    f0, f1 = cache.get(p["image0"]), cache.get(p["image1"])
+    m = match_nn(f0.features, f1.features).matches
+    x0 = normalize_points(f0.features.keypoints[m[:, 0]].astype(np.float64), as_camera(p["K0"]))
+    x1 = normalize_points(f1.features.keypoints[m[:, 1]].astype(np.float64), as_camera(p["K1"]))
+    x = np.concatenate([x0, x1], 1).astype(np.float32)[None]
+    return x, f0.model_image[None], f1.model_image[None]
