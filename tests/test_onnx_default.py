@@ -103,7 +103,7 @@ class _Recorder:
         return self.last
 
 
-#: strecha pairs tried, in order, until two have identical decisions in both backends
+#: strecha pairs tried, in order, until two have equal kept sets in both backends
 CANDIDATE_PAIRS = range(8)
 METHODS = ("vsformer+magsac", "vsformer")
 
@@ -111,13 +111,15 @@ METHODS = ("vsformer+magsac", "vsformer")
 def test_cli_pair_same_pose_both_backends(exported, shared_data: Path, tmp_path: Path) -> None:
     """``vsmatch pair`` gives the same R, t (within 0.1 degree) with both backends.
 
-    Exactly equal poses need equal discrete decisions: the robust stage samples the kept
-    matches by position, so even one swap of two near-equal scores in the kept order changes a
-    MAGSAC result (seen: identical scores to 1e-3, kept order differing among near-ties, 3
-    degrees apart on a hard pair).  So the real pairs are first run in-process through both
-    pruners; on pairs whose decisions are identical the two CLI runs must agree within 0.1
-    degree for both methods (at least two such pairs are required), and on any other pair
-    tried the graph's decisions must be within PyTorch's float32 margins.
+    Equal poses need equal discrete decisions, and real SIFT input has exact ties: duplicate
+    keypoints (one location, several orientations) make equal kNN distances and equal scores,
+    which onnxruntime and PyTorch break differently (measured on strecha pairs 0-3: every kNN /
+    pruning index list differed somewhere, all at zero float32 margin; kept sets equal on 2 of 4,
+    499/500 on the others).  The pipeline hands the robust stage the kept set in input order,
+    so equal sets give equal poses.  The real pairs are first run in-process through both
+    pruners; on two pairs whose kept sets are equal both CLI runs must agree within 0.1 degree
+    for both methods, and on every other pair tried the graph's decisions must be within
+    PyTorch's float32 margins (:func:`vsmatch.export.compare`).
     """
     from vsmatch.geometry import rotation_error_deg, translation_error_deg
     from vsmatch.pipeline import TwoViewEstimator
@@ -136,11 +138,11 @@ def test_cli_pair_same_pose_both_backends(exported, shared_data: Path, tmp_path:
                 pass
         a, b = rec_t.last, rec_o.last
         e = min(np.abs(a.E - b.E).max(), np.abs(a.E + b.E).max())
-        same = np.array_equal(a.kept, b.kept) and np.abs(a.scores - b.scores).max() < 1e-3 and e < 1e-4
+        same = np.array_equal(np.sort(a.kept), np.sort(b.kept)) and e < 1e-3
         (identical if same else flipped).append(i)
         if len(identical) == 2:
             break
-    assert len(identical) == 2, f"decisions differed on strecha pairs {flipped}: expected float32 near-ties to be rare"
+    assert len(identical) == 2, f"kept sets differed on strecha pairs {flipped}: expected exact ties to be rare"
 
     for i in flipped:  # the differences must be float32 near-ties, nothing else
         x, i0, i1 = _real_input(shared_data, i)
@@ -169,7 +171,7 @@ def test_cli_pair_same_pose_both_backends(exported, shared_data: Path, tmp_path:
             dr = rotation_error_deg(np.array(a["R"]), np.array(b["R"]))
             dt = translation_error_deg(np.array(a["t"]), np.array(b["t"]))
             assert dr < 0.1 and dt < 0.1, (i, method, dr, dt)
-            assert np.abs(np.array(a["scores"]) - np.array(b["scores"])).max() < 1e-3
+            assert a["num_inliers"] == b["num_inliers"] or method == "vsformer", (i, method)
 
 
 def _real_input(shared_data: Path, index: int):

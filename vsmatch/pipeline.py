@@ -266,7 +266,10 @@ def estimate_from_matches(
             thr_n = float(threshold) / robust.mean_focal(cam0, cam1)
             inliers = np.asarray(out.epi, np.float64).reshape(M) < thr_n**2
         else:
-            idx = np.asarray(out.kept, np.int64).reshape(-1)
+            # In input order, not the network's: kept sets equal up to the order of exact score
+            # ties (duplicate SIFT keypoints; onnxruntime and PyTorch break ties differently)
+            # then give the robust stage the same input.
+            idx = np.sort(np.asarray(out.kept, np.int64).reshape(-1))
             if len(idx) < robust.MIN_POINTS:
                 raise TooFewMatchesError(f"the network kept only {len(idx)} matches")
             with _Timer(timings, "robust"):
