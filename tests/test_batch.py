@@ -302,7 +302,9 @@ def test_input_errors_are_one_line(shared_data: Path, tmp_path: Path) -> None:
     # A rerun into the same OUT with other settings is refused, not mixed.
     assert run_batch(folder, out, k_file=K).num_failed == 0
     code, msg = run(folder, "--out", out, "--K", K, "--method", "ransac")
-    assert code == 2 and "other settings" in msg and "magsac" in msg
+    from vsmatch.pipeline import DEFAULT_METHOD
+
+    assert code == 2 and "other settings" in msg and f"method={DEFAULT_METHOD!r}" in msg
     # Another run holding OUT's lock.
     import fcntl
 

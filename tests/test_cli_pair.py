@@ -56,6 +56,21 @@ def test_example_pair_all_outputs(example_pair: Path, tmp_path: Path) -> None:
     assert img is not None and img.shape == (480, 1280, 3)
 
 
+def test_readme_command_default_method(example_pair: Path, tmp_path: Path) -> None:
+    """The README's first command (no --method): the shipped weights prune, PoseLib refines."""
+    from vsmatch.pipeline import DEFAULT_METHOD
+
+    e = example_pair
+    r = run_cli("pair", e / "image0.png", e / "image1.png", "--K", e / "K.txt",
+                "--gt", e / "pose_gt.txt", "--json", tmp_path / "o.json")
+    assert r.returncode == 0, r.stderr
+    assert f"relative pose ({DEFAULT_METHOD})" in r.stdout and "prune" in r.stdout
+    d = json.loads((tmp_path / "o.json").read_text())
+    assert d["method"] == DEFAULT_METHOD == "vsformer+poselib"
+    assert "prune" in d["timings"] and d["num_inliers"] >= 100
+    assert d["rotation_error_deg"] < 0.5 and d["translation_error_deg"] < 1.0
+
+
 REAL_PAIRS = [("strecha", 0), ("strecha", 100), ("kitti", 0), ("kitti", 50)]
 
 

@@ -49,9 +49,10 @@ from vsmatch.features import (
 )
 from vsmatch.geometry import pose_from_essential
 
-# The method used when none is given (CLI, API, batch). The lead switches this to a
-# vsformer method once default weights ship.
-DEFAULT_METHOD = "magsac"
+# The method used when none is given (CLI, API, batch): the shipped weights' pruning, then
+# PoseLib's LO-RANSAC on the kept matches.  Held out (vsmatch/weights/MODEL_CARD.md) it had the
+# best AUC@5 of every method on every source; the network's E alone is not yet good enough.
+DEFAULT_METHOD = "vsformer+poselib"
 
 CLASSIC_METHODS = robust.METHODS
 METHODS = (

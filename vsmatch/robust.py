@@ -36,7 +36,7 @@ MIN_POINTS = 5
 
 
 def poselib_available() -> bool:
-    """True when the optional ``poselib`` package can be imported."""
+    """True when ``poselib`` (a dependency, so normally always) can be imported."""
     return importlib.util.find_spec("poselib") is not None
 
 
@@ -115,7 +115,7 @@ def _opencv(p0, p1, cam0, cam1, method, threshold, prob, max_iters):
 
 def _poselib(p0, p1, cam0, cam1, threshold):
     if not poselib_available():
-        raise VsmatchError("method poselib needs the optional package: pip install poselib")
+        raise VsmatchError("method poselib needs the poselib package (a vsmatch dependency): pip install poselib")
     import poselib
 
     x0n = normalize_points(p0, cam0)
