@@ -67,7 +67,7 @@ def test_readme_command_default_method(example_pair: Path, tmp_path: Path) -> No
     assert f"relative pose ({DEFAULT_METHOD})" in r.stdout and "prune" in r.stdout
     d = json.loads((tmp_path / "o.json").read_text())
     assert d["method"] == DEFAULT_METHOD == "vsformer+poselib"
-    assert "prune" in d["timings"] and d["num_inliers"] >= 100
+    assert {"prune", "load model"} <= set(d["timings"]) and d["num_inliers"] >= 100
     assert d["rotation_error_deg"] < 0.5 and d["translation_error_deg"] < 1.0
 
 

@@ -372,10 +372,15 @@ class TwoViewEstimator:
         with _Timer(timings, "match"):
             matches = match_nn(f0.features, f1.features)
         method = self.method if method is None else method
+        pruner = None
+        if is_vsformer(method):
+            if self._pruner is None:  # the first pair pays for loading the network: say so
+                with _Timer(timings, "load model"):
+                    pruner = self.pruner
+            pruner = self.pruner
         res = estimate_from_matches(
             f0.features.keypoints, f1.features.keypoints, matches, cam0, cam1,
-            f0.model_image, f1.model_image, method=method,
-            pruner=self.pruner if is_vsformer(method) else None,
+            f0.model_image, f1.model_image, method=method, pruner=pruner,
             threshold=self.threshold, prob=self.prob, max_iters=self.max_iters, timings=timings,
         )
         res.image_size0, res.image_size1 = f0.image_size, f1.image_size
