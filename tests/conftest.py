@@ -65,3 +65,19 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 600) -> subpro
         [sys.executable, "-m", "vsmatch.cli", *map(str, args)],
         cwd=str(cwd or REPO_ROOT), env=env, capture_output=True, text=True, timeout=timeout,
     )
+
+
+def network_input(folder: Path, index: int):
+    """The network input of a real pair (SIFT NN matches, K-normalised) as the pipeline builds
+    it: x (1, N, 4) float32 and the two (1, 3, 120, 160) images."""
+    from vsmatch.camera import as_camera, normalize_points
+    from vsmatch.features import FeatureCache, match_nn
+
+    p = read_gt_pair(folder, index)
+    cache = FeatureCache()
+    f0, f1 = cache.get(p["image0"]), cache.get(p["image1"])
+    m = match_nn(f0.features, f1.features).matches
+    x0 = normalize_points(f0.features.keypoints[m[:, 0]].astype(np.float64), as_camera(p["K0"]))
+    x1 = normalize_points(f1.features.keypoints[m[:, 1]].astype(np.float64), as_camera(p["K1"]))
+    x = np.concatenate([x0, x1], 1).astype(np.float32)[None]
+    return x, f0.model_image[None], f1.model_image[None]

@@ -22,7 +22,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT, read_gt_pair, run_cli
+from conftest import REPO_ROOT, network_input, read_gt_pair, run_cli
 from vsmatch.errors import VsmatchError
 from vsmatch.export import compare, sample_input
 from vsmatch.model import DEFAULT_WEIGHTS
@@ -148,7 +148,7 @@ def test_cli_pair_same_pose_both_backends(exported, shared_data: Path, tmp_path:
     assert len(identical) == 2, f"kept sets differed on strecha pairs {flipped}: expected exact ties to be rare"
 
     for i in flipped:  # the differences must be float32 near-ties, nothing else
-        x, i0, i1 = _real_input(shared_data, i)
+        x, i0, i1 = network_input(shared_data / "strecha", i)
         chk = compare(exported.pruner.run_graph(x, i0, i1), exported.net, x, i0, i1)
         assert chk.passed, (i, chk.failures)
 
@@ -175,18 +175,3 @@ def test_cli_pair_same_pose_both_backends(exported, shared_data: Path, tmp_path:
             dt = translation_error_deg(np.array(a["t"]), np.array(b["t"]))
             assert dr < 0.1 and dt < 0.1, (i, method, dr, dt)
             assert a["num_inliers"] == b["num_inliers"] or method == "vsformer", (i, method)
-
-
-def _real_input(shared_data: Path, index: int):
-    """The network input of a strecha pair, as the pipeline builds it."""
-    from vsmatch.camera import as_camera, normalize_points
-    from vsmatch.features import FeatureCache, match_nn
-
-    p = read_gt_pair(shared_data / "strecha", index)
-    cache = FeatureCache()
-    f0, f1 = cache.get(p["image0"]), cache.get(p["image1"])
-    m = match_nn(f0.features, f1.features).matches
-    x0 = normalize_points(f0.features.keypoints[m[:, 0]].astype(np.float64), as_camera(p["K0"]))
-    x1 = normalize_points(f1.features.keypoints[m[:, 1]].astype(np.float64), as_camera(p["K1"]))
-    x = np.concatenate([x0, x1], 1).astype(np.float32)[None]
-    return x, f0.model_image[None], f1.model_image[None]

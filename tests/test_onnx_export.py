@@ -22,7 +22,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT, read_gt_pair, run_cli
+from conftest import REPO_ROOT, network_input, read_gt_pair, run_cli
 from vsmatch.export import FORMAT, OUTPUT_NAMES, compare
 from vsmatch.geometry import epipolar_distance
 from vsmatch.runtime.onnx_backend import OnnxPruner
@@ -154,23 +154,9 @@ def test_onnx_pruner_output(pruner, ref) -> None:
     assert pruner.info["variant"] == "default" and pruner.min_points == 16
 
 
-def _real_matches(folder: Path, index: int):
-    from vsmatch.camera import as_camera, normalize_points
-    from vsmatch.features import FeatureCache, match_nn
-
-    p = read_gt_pair(folder, index)
-    cache = FeatureCache()
-    f0, f1 = cache.get(p["image0"]), cache.get(p["image1"])
-    m = match_nn(f0.features, f1.features).matches
-    x0 = normalize_points(f0.features.keypoints[m[:, 0]].astype(np.float64), as_camera(p["K0"]))
-    x1 = normalize_points(f1.features.keypoints[m[:, 1]].astype(np.float64), as_camera(p["K1"]))
-    x = np.concatenate([x0, x1], 1).astype(np.float32)[None]
-    return x, f0.model_image[None], f1.model_image[None]
-
-
 def test_real_pair_parity(pruner, net, shared_data: Path) -> None:
     """SIFT NN matches of a real pair (with duplicate correspondences, i.e. exact ties)."""
-    x, i0, i1 = _real_matches(shared_data / "strecha", 0)
+    x, i0, i1 = network_input(shared_data / "strecha", 0)
     chk = compare(pruner.run_graph(x, i0, i1), net, x, i0, i1)
     assert chk.passed, chk.failures
     assert chk.kept_overlap >= 0.9 * chk.kept
