@@ -36,7 +36,6 @@ import json
 import math
 import os
 import re
-import sys
 import time
 import traceback
 from collections.abc import Iterator, Sequence
@@ -530,24 +529,8 @@ def _forgetting_worker() -> Iterator[None]:
         _WORKER = None
 
 
-#: torch intra-op threads for a pair, in every process whatever --workers is: the network's
-#: float32 reductions change in the last digits with the thread count, enough to change a
-#: robust estimator's choice, and a result must not depend on the number of workers.
+#: torch threads for a pair in every process, whatever --workers is (see fixed_torch_threads).
 PAIR_TORCH_THREADS = 1
-
-
-@contextlib.contextmanager
-def _fixed_torch_threads(threads: int) -> Iterator[None]:
-    torch = sys.modules.get("torch")  # not imported: no network here (classic or onnx)
-    if torch is None:
-        yield
-        return
-    restore = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(restore)
 
 
 def _task(item: tuple[str, Any]) -> tuple[str, Any]:
@@ -555,7 +538,9 @@ def _task(item: tuple[str, Any]) -> tuple[str, Any]:
     assert _WORKER is not None, "batch worker not initialised"
     if kind == "image":
         return kind, _WORKER.extract(arg)
-    with _fixed_torch_threads(PAIR_TORCH_THREADS):
+    from vsmatch.parallel import fixed_torch_threads
+
+    with fixed_torch_threads(PAIR_TORCH_THREADS):
         return kind, _WORKER.run_pair(arg)
 
 

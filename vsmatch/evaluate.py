@@ -438,20 +438,15 @@ def run_eval(
     with bar:
         task = bar.add_task("eval", total=len(pairs))
         if workers == 1:
-            restore = None
-            if needs_network(settings.methods):
-                import torch
+            from vsmatch.parallel import fixed_torch_threads
 
-                restore = torch.get_num_threads()
-                torch.set_num_threads(settings.threads)
-            try:
+            if needs_network(settings.methods):
+                import torch  # noqa: F401 - imported now, so its threads are set below
+            with fixed_torch_threads(settings.threads):
                 evaluator = PairEvaluator(root, settings, pruner=pruner)
                 for i, pair in enumerate(pairs):
                     records[i] = evaluate_pair(evaluator, pair)
                     bar.advance(task)
-            finally:
-                if restore is not None:
-                    torch.set_num_threads(restore)
         else:
             # The shared worker machinery (spawned processes, threads split, an initializer
             # that fails -- e.g. missing weights -- raised here instead of respawning forever).

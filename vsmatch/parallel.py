@@ -17,6 +17,7 @@ A worker that dies (killed, out of memory) raises ``VsmatchError`` instead of ha
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
 import sys
@@ -48,6 +49,24 @@ def _set_threads(threads: int) -> None:
     cv2.setNumThreads(threads)
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(threads)
+
+
+@contextlib.contextmanager
+def fixed_torch_threads(threads: int) -> Iterator[None]:
+    """torch intra-op threads set to ``threads`` inside, restored after; a no-op while torch is
+    not imported (classic methods, the onnx backend).  The network's float32 reductions change
+    in the last digits with the thread count, enough to change a robust estimator's choice, so
+    batch and eval fix it to keep results independent of the number of workers."""
+    torch = sys.modules.get("torch")
+    if torch is None:
+        yield
+        return
+    restore = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(restore)
 
 
 def _portable(exc: BaseException) -> BaseException:

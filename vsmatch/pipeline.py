@@ -372,12 +372,10 @@ class TwoViewEstimator:
         with _Timer(timings, "match"):
             matches = match_nn(f0.features, f1.features)
         method = self.method if method is None else method
-        pruner = None
-        if is_vsformer(method):
-            if self._pruner is None:  # the first pair pays for loading the network: say so
-                with _Timer(timings, "load model"):
-                    pruner = self.pruner
-            pruner = self.pruner
+        if is_vsformer(method) and self._pruner is None:
+            with _Timer(timings, "load model"):  # the first pair pays for it: say so
+                self.pruner  # noqa: B018 - loads it
+        pruner = self.pruner if is_vsformer(method) else None
         res = estimate_from_matches(
             f0.features.keypoints, f1.features.keypoints, matches, cam0, cam1,
             f0.model_image, f1.model_image, method=method, pruner=pruner,
