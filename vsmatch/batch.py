@@ -47,7 +47,7 @@ import numpy as np
 
 from vsmatch.camera import Camera, CameraTable, load_camera, load_camera_table
 from vsmatch.errors import InputError, VsmatchError, as_known, one_line
-from vsmatch.features import SIFT_NUM_FEATURES
+from vsmatch.features import DEFAULT_MAX_SIZE, SIFT_NUM_FEATURES
 
 RUN_VERSION = 1
 SUMMARY_VERSION = 1
@@ -91,6 +91,7 @@ class BatchSettings:
     prob: float = 0.999
     max_iters: int = 10000
     num_features: int = SIFT_NUM_FEATURES
+    max_size: int = DEFAULT_MAX_SIZE
 
     def fingerprint(self) -> dict[str, Any]:
         """The settings that change results (device and worker count do not)."""
@@ -466,7 +467,8 @@ class BatchWorker:
         self.layout = Layout(Path(cfg.out), Path(cfg.cache_dir))
         self.intrinsics = cfg.intrinsics
         # A small memory LRU on top of the disk cache: consecutive pairs share images.
-        self.cache = FeatureCache(cfg.cache_dir, num_features=s.num_features, max_items=32)
+        self.cache = FeatureCache(cfg.cache_dir, num_features=s.num_features, max_items=32,
+                                  max_size=s.max_size)
         self.est = TwoViewEstimator(method=s.method, weights=s.weights, backend=s.backend,
                                     device=s.device, threshold=s.threshold, prob=s.prob,
                                     max_iters=s.max_iters, onnx=s.onnx,

@@ -71,6 +71,15 @@ def network_options(command):
     return command
 
 
+def max_size_option(command):
+    """--max-size: the longer side SIFT runs at (pair, batch, eval, dataset)."""
+    return click.option(
+        # = features.DEFAULT_MAX_SIZE (a test pins it), spelled out to keep the CLI import light
+        "--max-size", default=1600, show_default=True, type=click.IntRange(min=0),
+        help="Shrink an image whose longer side exceeds PX (cv2.INTER_AREA) before SIFT; "
+             "keypoints and K stay in the original pixels. 0: full size.")(command)
+
+
 def load_pose_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Ground-truth pose file: a 4×4 T_0to1 (16 numbers) or a 3×4 [R | t] (12 numbers).
 
@@ -118,11 +127,12 @@ def load_pose_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
               help="Write the result as .npz.")
 @click.option("--viz", "viz_out", type=click.Path(path_type=Path), default=None,
               help="Write a picture of the matches (inliers green, outliers red).")
+@max_size_option
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
 def pair(img1: Path, img2: Path, k_file: Path, k2_file: Path | None, method: str | None,
          threshold: float, prob: float, max_iters: int, weights: str, backend: str,
          onnx_file: Path | None, device: str, gt_file: Path | None, json_out: Path | None,
-         npz_out: Path | None, viz_out: Path | None, quiet: bool) -> None:
+         npz_out: Path | None, viz_out: Path | None, max_size: int, quiet: bool) -> None:
     """Relative pose of IMG2 with respect to IMG1 (x2 = R x1 + t, |t| = 1)."""
     from vsmatch.camera import load_cameras
     from vsmatch.geometry import rotation_error_deg, translation_error_deg
@@ -138,7 +148,7 @@ def pair(img1: Path, img2: Path, k_file: Path, k2_file: Path | None, method: str
     gt = load_pose_file(gt_file) if gt_file is not None else None
     est = TwoViewEstimator(method=method, weights=weights, backend=backend, device=device,
                            threshold=threshold, prob=prob, max_iters=max_iters,
-                           onnx=str(onnx_file) if onnx_file else None)
+                           onnx=str(onnx_file) if onnx_file else None, max_size=max_size)
     res = est.estimate(img1, img2, cam0, cam1)
 
     errors = None
@@ -220,11 +230,13 @@ def _print_result(res, errors: dict | None) -> None:
               help="Keep SIFT features on disk between runs (.npz per image).")
 @click.option("--json", "json_out", type=click.Path(path_type=Path), default=None,
               help="Write the report (summaries and per-pair errors) as JSON.")
+@max_size_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no table.")
 def eval_cmd(pairs_file: Path, root: Path, methods: str, weights: str, backend: str,
              onnx_file: Path | None, device: str, threshold: float, cameras: Path | None,
              pair_filter: str | None, every: int, max_pairs: int | None, workers: int,
-             threads: int, cache_dir: Path | None, json_out: Path | None, quiet: bool) -> None:
+             threads: int, cache_dir: Path | None, json_out: Path | None, max_size: int,
+             quiet: bool) -> None:
     """Evaluate methods on a pairs file with ground truth (AUC, mAP, errors, P/R/F, time)."""
     from rich.console import Console
 
@@ -237,7 +249,7 @@ def eval_cmd(pairs_file: Path, root: Path, methods: str, weights: str, backend: 
         pairs_file, root, method_list, weights=weights, backend=backend, device=device,
         onnx=onnx_file, threshold=threshold, cameras=cameras, pair_filter=pair_filter,
         every=every, max_pairs=max_pairs, workers=workers, threads=threads, cache_dir=cache_dir,
-        progress=not quiet, console=err_console,
+        progress=not quiet, console=err_console, max_size=max_size,
     )
     if json_out is not None:
         ev.write_report(report, json_out)
@@ -281,13 +293,16 @@ def _progress_printer(label: str):
 @click.option("--exclude", default=None, help="Drop pairs where EITHER name matches this regex.")
 @click.option("--cache-dir", type=click.Path(path_type=Path), default=None,
               help="Keep SIFT features on disk between runs (.npz per image).")
+@max_size_option
 def dataset_build(pairs_file: Path, root: Path, out_file: Path, cameras: Path | None,
-                  include: str | None, exclude: str | None, cache_dir: Path | None) -> None:
+                  include: str | None, exclude: str | None, cache_dir: Path | None,
+                  max_size: int) -> None:
     """Turn a SuperGlue-format pairs file with ground truth into a training cache."""
     from vsmatch.data.build import build_real
 
     path, n, skipped = build_real(pairs_file, root, out_file, cameras, include, exclude,
-                                  cache_dir, progress=_progress_printer(str(out_file)))
+                                  cache_dir, progress=_progress_printer(str(out_file)),
+                                  max_size=max_size)
     for s in skipped:
         click.echo(f"skipped {s}", err=True)
     click.echo(f"wrote {path}: {n} pairs ({len(skipped)} skipped)")
@@ -299,11 +314,15 @@ def dataset_build(pairs_file: Path, root: Path, out_file: Path, cameras: Path | 
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--workers", default=1, show_default=True, type=int,
               help="Processes; the result does not depend on it.")
-def dataset_synth(out_file: Path, num_pairs: int, seed: int, workers: int) -> None:
+@click.option("--style", type=click.Choice(["default", "hard"]), default="default", show_default=True,
+              help="hard: one-plane scenes, indoor rooms with weak/repeated texture, strong roll, "
+                   "wide baselines; a quarter at 1280x960.")
+def dataset_synth(out_file: Path, num_pairs: int, seed: int, workers: int, style: str) -> None:
     """Render synthetic multi-plane pairs (exact ground truth) into a training cache."""
     from vsmatch.data.build import build_synth
 
-    path, n = build_synth(out_file, num_pairs, seed, workers, progress=_progress_printer(str(out_file)))
+    path, n = build_synth(out_file, num_pairs, seed, workers, progress=_progress_printer(str(out_file)),
+                          style=style)
     click.echo(f"wrote {path}: {n} pairs")
 
 
@@ -311,7 +330,8 @@ def dataset_synth(out_file: Path, num_pairs: int, seed: int, workers: int) -> No
 @click.option("--data-root", default="../shared/data", show_default=True, type=click.Path(path_type=Path))
 @click.option("--out-dir", default="cache", show_default=True, type=click.Path(path_type=Path))
 @click.option("--cache-dir", type=click.Path(path_type=Path), default=None)
-def dataset_build_shared(data_root: Path, out_dir: Path, cache_dir: Path | None) -> None:
+@max_size_option
+def dataset_build_shared(data_root: Path, out_dir: Path, cache_dir: Path | None, max_size: int) -> None:
     """Build the documented train/val split of ../shared/data (vsmatch/data/split.py)."""
     from vsmatch.data.build import build_real
     from vsmatch.data.split import SHARED_SPLIT
@@ -319,7 +339,8 @@ def dataset_build_shared(data_root: Path, out_dir: Path, cache_dir: Path | None)
     for r in SHARED_SPLIT:
         src = data_root / r.source
         path, n, skipped = build_real(src / "pairs_gt.txt", src, out_dir / r.cache_name,
-                                      include=r.include, exclude=r.exclude, feature_cache=cache_dir)
+                                      include=r.include, exclude=r.exclude, feature_cache=cache_dir,
+                                      max_size=max_size)
         click.echo(f"wrote {path}: {n} pairs ({r.side}; {len(skipped)} skipped)")
 
 
@@ -344,11 +365,21 @@ def dataset_build_shared(data_root: Path, out_dir: Path, cache_dir: Path | None)
 @click.option("--threads", default=None, type=int, help="torch CPU threads.")
 @click.option("--variant", type=click.Choice(["default", "light"]), default="default", show_default=True)
 @click.option("--image-root", default=None, help="Root of official dumps' relative image paths.")
+@click.option("--side-inputs", default="", show_default=True,
+              help="Comma-separated side inputs of the first embedding: ratio, mutual (default none: "
+                   "the official network).")
+@click.option("--init", "init_weights", default=None,
+              help="Start from these weights (default, a .safetensors or official .pth); side-input "
+                   "columns they lack start at zero.")
+@click.option("--select", type=click.Choice(["e_hat", "kept_poselib"]), default="e_hat", show_default=True,
+              help="Validation figure that picks best.safetensors: the network's E, or PoseLib on "
+                   "the kept matches (the default method).")
 def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batch: int,
               num_points: int | None, lr: float | None, essential_warmup: int | None,
               val_every: int, val_pairs: int, save_every: int, seed: int, device: str,
               max_minutes: float | None, threads: int | None, variant: str,
-              image_root: str | None) -> None:
+              image_root: str | None, side_inputs: str, init_weights: str | None,
+              select: str) -> None:
     """Train VSFormer (single process, or under torchrun for DDP)."""
     from rich.console import Console
 
@@ -360,6 +391,8 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
         essential_warmup=essential_warmup, val_every=val_every, val_pairs=val_pairs,
         save_every=save_every, seed=seed, device=device, max_minutes=max_minutes,
         threads=threads, variant=variant, image_root=image_root,
+        side_inputs=[n.strip() for n in side_inputs.split(",") if n.strip()], init=init_weights,
+        select=select,
     )
     summary = train(cfg, resume=resume, console=Console(stderr=True))
     click.echo(json.dumps(summary))
@@ -391,12 +424,13 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
               help="Processes running pairs in parallel (each loads the model once).")
 @click.option("--cache-dir", type=click.Path(path_type=Path), default=None,
               help="Feature cache folder (default: OUT/features); may be shared between runs.")
+@max_size_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no table.")
 def batch_cmd(source: Path, out_dir: Path, pairs_file: Path | None, root: Path | None,
               k_file: Path | None, cameras: Path | None, pairing: str, method: str | None,
               threshold: float, prob: float, max_iters: int, weights: str, backend: str,
               onnx_file: Path | None, device: str, workers: int, cache_dir: Path | None,
-              quiet: bool) -> None:
+              max_size: int, quiet: bool) -> None:
     """Relative poses of many pairs: a folder of images (paired by --pairing) or a pairs file.
 
     Resumable (a rerun skips finished pairs); a failed pair is recorded with its reason and the
@@ -409,7 +443,7 @@ def batch_cmd(source: Path, out_dir: Path, pairs_file: Path | None, root: Path |
 
     settings = BatchSettings(method=method or "", weights=weights, backend=backend, device=device,
                              onnx=str(onnx_file) if onnx_file else None, threshold=threshold,
-                             prob=prob, max_iters=max_iters)
+                             prob=prob, max_iters=max_iters, max_size=max_size)
     report = run_batch(source, out_dir, pairs_file=pairs_file, root=root, pairing=pairing,
                        k_file=k_file, cameras=cameras, settings=settings, workers=workers,
                        cache_dir=cache_dir, progress=not quiet, console=Console(stderr=True))

@@ -32,6 +32,7 @@ import numpy as np
 
 from vsmatch.data.pairs import PairInfo, read_distortion_header, read_pairs
 from vsmatch.errors import InputError, as_known, one_line
+from vsmatch.features import DEFAULT_MAX_SIZE, check_max_size
 
 AUC_THRESHOLDS: tuple[int, ...] = (5, 10, 20)
 MAP_THRESHOLDS: tuple[int, ...] = (5, 10, 15, 20)
@@ -194,6 +195,7 @@ class EvalSettings:
     # --workers 1 numbers. Classic methods and SIFT do not depend on it.
     threads: int = 1
     cache_dir: str | None = None  # FeatureCache's on-disk cache (None: in memory only)
+    max_size: int = DEFAULT_MAX_SIZE  # longer side SIFT runs at (features.detect; 0 = full)
 
 
 def _none_if_inf(x: float | None) -> float | None:
@@ -211,7 +213,7 @@ class PairEvaluator:
 
         self.root = Path(root)
         self.settings = settings
-        self.cache = FeatureCache(settings.cache_dir)
+        self.cache = FeatureCache(settings.cache_dir, max_size=settings.max_size)
         self.dist = None if settings.dist is None else np.asarray(settings.dist, dtype=np.float64)
         self.pruner = pruner  # a ready Pruner (any backend); else built from the settings
         if self.pruner is None and needs_network(settings.methods):
@@ -604,6 +606,7 @@ def evaluate_file(
     cache_dir: str | Path | None = None,
     progress: bool = True,
     console=None,
+    max_size: int = DEFAULT_MAX_SIZE,
 ) -> dict[str, Any]:
     """Everything ``vsmatch eval`` does except printing: read, select, run, summarise."""
     root = Path(root)
@@ -615,6 +618,7 @@ def evaluate_file(
     settings = EvalSettings(
         methods=list(methods), weights=str(weights), backend=backend, device=device,
         onnx=None if onnx is None else str(onnx), threshold=threshold, threads=threads,
+        max_size=check_max_size(max_size),
         dist=resolve_distortion(pairs_file, root, cameras),
         cache_dir=None if cache_dir is None else str(cache_dir),
     )

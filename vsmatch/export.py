@@ -3,7 +3,10 @@
 The graph (``vsmatch export-onnx``, :func:`export_onnx`) computes exactly what
 :class:`vsmatch.runtime.torch_backend.TorchPruner` computes, for one pair:
 
-    inputs   x (1, N, 4) float32   normalised correspondences [x1, y1, x2, y2], N dynamic (>= 16)
+    inputs   x (1, N, 4+k) float32 normalised correspondences [x1, y1, x2, y2], N dynamic (>= 16),
+                                   then the k side columns of weights with ``side_inputs``
+                                   (``vsmatch.side``; k = 0 for official weights; the graph's
+                                   metadata ``side_inputs`` names them)
              image0, image1 (1, 3, 120, 160) float32, RGB 0-255 (``features.model_image``)
     outputs  scores (N) float32    per input: sigmoid(w2_mask) for the N2 kept by both prunings,
                                    sigmoid(w1_it2) for those dropped by the second pruning,
@@ -119,7 +122,7 @@ def graph_outputs(out: dict[str, Any]) -> tuple[Tensor, ...]:
 
 
 class PrunerGraph(nn.Module):
-    """``VSFormer`` -> the exported function: (x (1, N, 4), image0, image1) -> ``OUTPUT_NAMES``."""
+    """``VSFormer`` -> the exported function: (x (1, N, 4 + k), image0, image1) -> ``OUTPUT_NAMES``."""
 
     def __init__(self, net: nn.Module) -> None:
         super().__init__()
@@ -166,12 +169,14 @@ def _smooth_image(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     return np.round(img).astype(np.float32)
 
 
-def sample_input(n: int, seed: int = 0, inlier_ratio: float = 0.3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A synthetic pair: x (1, n, 4) float32, image0, image1 (1, 3, 120, 160) float32.
+def sample_input(n: int, seed: int = 0, inlier_ratio: float = 0.3,
+                 side_inputs: tuple[str, ...] = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A synthetic pair: x (1, n, 4 + k) float32, image0, image1 (1, 3, 120, 160) float32.
 
     A random relative pose (rotation up to 20 degrees, unit translation), ``inlier_ratio`` of
     the rows projected from points at depth 2-10 (noise 1e-3), the rest uniform outliers in
-    [-0.6, 0.6]^4; image1 is a shifted view of image0's texture mixed with its own.
+    [-0.6, 0.6]^4; image1 is a shifted view of image0's texture mixed with its own. The k side
+    columns: a ratio uniform in [0.2, 1] and a random mutual flag per row.
     """
     rng = np.random.default_rng([seed, n])
     axis = rng.normal(size=3)
@@ -193,7 +198,13 @@ def sample_input(n: int, seed: int = 0, inlier_ratio: float = 0.3) -> tuple[np.n
             rows.append([u[0], u[1], v[0], v[1]])
     x = np.concatenate([np.array(rows).reshape(-1, 4) + rng.normal(0, 1e-3, (len(rows), 4)),
                         rng.uniform(-0.6, 0.6, (n - len(rows), 4))])
-    x = x[rng.permutation(n)].astype(np.float32)[None]
+    x = x[rng.permutation(n)].astype(np.float32)
+    if side_inputs:
+        from vsmatch.side import side_array
+
+        x = np.concatenate([x, side_array(side_inputs, rng.uniform(0.2, 1.0, n),
+                                          rng.random(n) < 0.5, n)], axis=1)
+    x = x[None]
     base = _smooth_image(rng, 120, 200)
     img0 = base[:, :, :160]
     img1 = np.round(0.7 * base[:, :, 24:184] + 0.3 * _smooth_image(rng, 120, 160)).astype(np.float32)
@@ -347,7 +358,7 @@ def compare(graph: dict[str, np.ndarray], net: nn.Module, x: np.ndarray, image0:
         replay_scores_max_diff=float(np.abs(graph["scores"] - rep["scores"]).max()),
         replay_E_max_diff=_e_diff(graph["E"], rep["E"]),
         replay_epi_max_rel_diff=_epi_rel(graph["epi"], rep["epi"]),
-        graph_epi_max_rel_diff=_epi_rel(graph["epi"], epipolar_distance(x[0, :, :2], x[0, :, 2:], graph["E"])),
+        graph_epi_max_rel_diff=_epi_rel(graph["epi"], epipolar_distance(x[0, :, :2], x[0, :, 2:4], graph["E"])),
         decision_violation={k: float(v.max()) for k, v in viol.items()},
         decision_margin_ratio=ratio,
         decisions_identical={k: bool(np.array_equal(graph[k], own[k])) for k in (*DECISIONS, "kept")},
@@ -525,9 +536,14 @@ def _quiet_exporter(verbose: bool):
             lg.setLevel(lv)
 
 
+def _side_inputs(net: nn.Module) -> tuple[str, ...]:
+    cfg = getattr(net, "config", None)
+    return tuple(getattr(cfg, "side_inputs", ()))
+
+
 def _trace(net: nn.Module, opset: int, sample_n: int, verbose: bool) -> Any:
     """torch.onnx.export (dynamo) of ``PrunerGraph(export_ready(net))`` -> onnx.ModelProto."""
-    x, i0, i1 = sample_input(sample_n)
+    x, i0, i1 = sample_input(sample_n, side_inputs=_side_inputs(net))
     graph = PrunerGraph(export_ready(net)).eval()
     dim_n = torch.export.Dim("N", min=16)
     try:
@@ -591,6 +607,7 @@ def export_onnx(
         "weights": label,
         "weights_sha256": sha,
         "min_points": str(MIN_POINTS),
+        "side_inputs": ",".join(_side_inputs(net)),
         "image_size": json.dumps(list(getattr(cfg, "image_size", (120, 160)))),
         "eigen_solver": f"jacobi (float64, {JACOBI_SWEEPS} cyclic sweeps)",
         "opset": str(opset),
@@ -603,7 +620,7 @@ def export_onnx(
         del nd.metadata_props[:]
         nd.doc_string = ""
     onnx.helper.set_model_props(model, meta)
-    model.doc_string = "vsmatch VSFormer pruner: (x (1,N,4), image0, image1 (1,3,120,160) RGB 0-255) -> scores, E, epi, kept"
+    model.doc_string = "vsmatch VSFormer pruner: (x (1,N,4+k side columns), image0, image1 (1,3,120,160) RGB 0-255) -> scores, E, epi, kept"
     onnx.checker.check_model(model)
 
     fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
@@ -616,7 +633,7 @@ def export_onnx(
         checks = []
         net64 = copy.deepcopy(net).double()
         for n in check_sizes:
-            x, i0, i1 = sample_input(n, seed=1)
+            x, i0, i1 = sample_input(n, seed=1, side_inputs=_side_inputs(net))
             checks.append(compare(sess.run_graph(x, i0, i1), net, x, i0, i1, tolerance=tolerance,
                                   net64=net64))
         failures = [f for c in checks for f in c.failures]

@@ -9,7 +9,10 @@ Image policy (applies to keypoints and to the visual input alike, so both always
   sensor image stored in 16 bits is not left dark), then rounded to uint8.
 
 SIFT runs on the grey conversion of the RGB uint8 image, exactly like the official dump
-scripts (``cv2.SIFT_create(nfeatures=2000, contrastThreshold=1e-5)``).
+scripts (``cv2.SIFT_create(nfeatures=2000, contrastThreshold=1e-5)``). With ``max_size`` > 0
+an image whose longer side exceeds it is first shrunk with ``cv2.INTER_AREA`` to that longer
+side; keypoints are reported in the original pixels (pixel-centre convention), so intrinsics
+stay the user's. The network's 160x120 visual input is always made from the full image.
 """
 from __future__ import annotations
 
@@ -29,6 +32,9 @@ from vsmatch.errors import ImageError
 SIFT_NUM_FEATURES = 2000
 SIFT_CONTRAST_THRESHOLD = 1e-5
 MODEL_IMAGE_SIZE = (160, 120)  # (width, height), the official visual input size
+# Longer image side SIFT runs at (0: the full image). Chosen on entry-P10 at 3072x2048
+# (docs/evaluation.md): the full-size photo lost matches and accuracy against its half-size copy.
+DEFAULT_MAX_SIZE = 1600
 # Bump when anything that changes cached results changes (detector, image policy, resize).
 _CACHE_VERSION = 1
 
@@ -184,15 +190,28 @@ def _is_truncated_jpeg(p: Path) -> bool:
 # ----------------------------------------------------------------------------- SIFT
 
 
-def detect(img_rgb: np.ndarray, num_features: int = SIFT_NUM_FEATURES) -> Features:
+def detection_scale(size: tuple[int, int], max_size: int) -> tuple[int, int] | None:
+    """(w', h') SIFT runs at for an image of ``size`` (w, h), or None for the full image."""
+    w, h = size
+    if max_size is None or max_size <= 0 or max(w, h) <= max_size:
+        return None
+    s = max_size / max(w, h)
+    return max(1, int(round(w * s))), max(1, int(round(h * s)))
+
+
+def detect(img_rgb: np.ndarray, num_features: int = SIFT_NUM_FEATURES, max_size: int = 0) -> Features:
     """SIFT on an RGB uint8 image -> Features with N ≤ num_features.
 
     img_rgb: (H, W, 3) uint8 RGB (grey (H, W) accepted). OpenCV's SIFT can return one more
     keypoint than asked for (ties in retainBest); the strongest ``num_features`` by response
-    are kept, in SIFT's own order.
+    are kept, in SIFT's own order. max_size > 0: SIFT on the INTER_AREA-shrunk image whose
+    longer side is max_size (when larger), keypoints mapped back to the original pixels.
     """
     img = to_rgb_uint8(img_rgb)
     grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    small = detection_scale((grey.shape[1], grey.shape[0]), max_size)
+    if small is not None:
+        grey = cv2.resize(grey, small, interpolation=cv2.INTER_AREA)
     sift = cv2.SIFT_create(nfeatures=num_features, contrastThreshold=SIFT_CONTRAST_THRESHOLD)
     kps, desc = sift.detectAndCompute(grey, None)
     if not kps or desc is None:
@@ -203,6 +222,10 @@ def detect(img_rgb: np.ndarray, num_features: int = SIFT_NUM_FEATURES) -> Featur
         resp = np.array([k.response for k in kps], dtype=np.float32)
         keep = np.sort(np.argsort(-resp, kind="stable")[:num_features])
         pts, desc = pts[keep], desc[keep]
+    if small is not None:
+        # Pixel centres: small pixel i spans original [i / s, (i + 1) / s), centre (i + 0.5) / s.
+        sx, sy = small[0] / img.shape[1], small[1] / img.shape[0]
+        pts = ((pts + 0.5) / np.array([sx, sy], np.float32) - 0.5).astype(np.float32)
     return Features(np.ascontiguousarray(pts), np.ascontiguousarray(desc))
 
 
@@ -283,16 +306,29 @@ def model_image(img_rgb: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img.transpose(2, 0, 1).astype(np.float32))
 
 
-def extract(img_rgb: np.ndarray, num_features: int = SIFT_NUM_FEATURES) -> ImageFeatures:
+def extract(img_rgb: np.ndarray, num_features: int = SIFT_NUM_FEATURES,
+            max_size: int = DEFAULT_MAX_SIZE) -> ImageFeatures:
     """SIFT and the model input of one RGB image."""
     img = to_rgb_uint8(img_rgb)
-    return ImageFeatures((img.shape[1], img.shape[0]), detect(img, num_features), model_image(img))
+    return ImageFeatures((img.shape[1], img.shape[0]), detect(img, num_features, max_size),
+                         model_image(img))
 
 
 # ----------------------------------------------------------------------------- cache
 
 
-def _extract_timed(path: Path, num_features: int, timings: dict[str, float]) -> ImageFeatures:
+def check_max_size(max_size: int | None) -> int:
+    """``max_size`` as an int >= 0 (0: off); ImageError for a negative or non-integer value."""
+    try:
+        v = int(max_size or 0)
+    except (TypeError, ValueError):
+        raise ImageError(f"max size must be a whole number of pixels, got {max_size!r}") from None
+    if v < 0 or v != (max_size or 0):
+        raise ImageError(f"max size must be a whole number of pixels >= 0 (0: off), got {max_size!r}")
+    return v
+
+
+def _extract_timed(path: Path, num_features: int, max_size: int, timings: dict[str, float]) -> ImageFeatures:
     def add(name: str, t0: float) -> None:
         timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
 
@@ -300,7 +336,7 @@ def _extract_timed(path: Path, num_features: int, timings: dict[str, float]) -> 
     img = load_image(path)
     add("read", t0)
     t0 = time.perf_counter()
-    feats = detect(img, num_features)
+    feats = detect(img, num_features, max_size)
     add("sift", t0)
     t0 = time.perf_counter()
     mimg = model_image(img)
@@ -312,15 +348,17 @@ class FeatureCache:
     """Computes each image's ImageFeatures once.
 
     In memory (an LRU of ``max_items`` entries) and, with ``directory``, on disk as one .npz
-    per image, keyed by the resolved path, file size, mtime and the SIFT settings, so an
-    edited image or changed settings never reuse stale features. Disk writes are atomic, so
-    concurrent processes may share a directory.
+    per image, keyed by the resolved path, file size, mtime and the SIFT settings (features,
+    ``max_size``), so an edited image or changed settings never reuse stale features. Disk
+    writes are atomic, so concurrent processes may share a directory.
     """
 
     def __init__(self, directory: str | os.PathLike | None = None,
-                 num_features: int = SIFT_NUM_FEATURES, max_items: int = 256) -> None:
+                 num_features: int = SIFT_NUM_FEATURES, max_items: int = 256,
+                 max_size: int = DEFAULT_MAX_SIZE) -> None:
         self.directory = Path(directory) if directory is not None else None
         self.num_features = int(num_features)
+        self.max_size = check_max_size(max_size)
         self.max_items = int(max_items)
         self._mem: OrderedDict[str, ImageFeatures] = OrderedDict()
         self.hits = 0
@@ -330,6 +368,8 @@ class FeatureCache:
         st = p.stat()
         parts = [str(p.resolve()), str(st.st_size), str(st.st_mtime_ns), str(self.num_features),
                  repr(SIFT_CONTRAST_THRESHOLD), cv2.__version__, str(_CACHE_VERSION)]
+        if self.max_size:  # (absent for 0 so that full-image entries keep their old keys)
+            parts.append(f"max_size={self.max_size}")
         return hashlib.sha1("\0".join(parts).encode()).hexdigest()
 
     def get(self, path: str | os.PathLike,
@@ -351,7 +391,8 @@ class FeatureCache:
         item = self._load_disk(key)
         if item is None:
             self.misses += 1
-            item = _extract_timed(p, self.num_features, timings if timings is not None else {})
+            item = _extract_timed(p, self.num_features, self.max_size,
+                                  timings if timings is not None else {})
             self._save_disk(key, item)
         else:
             self.hits += 1

@@ -39,6 +39,7 @@ from vsmatch.errors import (
     VsmatchError,
 )
 from vsmatch.features import (
+    DEFAULT_MAX_SIZE,
     SIFT_NUM_FEATURES,
     FeatureCache,
     ImageFeatures,
@@ -48,6 +49,7 @@ from vsmatch.features import (
     to_rgb_uint8,
 )
 from vsmatch.geometry import pose_from_essential
+from vsmatch.side import side_array
 
 # The method used when none is given (CLI, API, batch): the shipped weights' pruning, then
 # PoseLib's LO-RANSAC on the kept matches.  Held out (vsmatch/weights/MODEL_CARD.md) it had the
@@ -259,8 +261,10 @@ def estimate_from_matches(
         if pruner is None:
             pruner = default_pruner()
         xn = np.concatenate([x0n, x1n], axis=1).astype(np.float32)
+        names = getattr(pruner, "side_inputs", ())
+        side = side_array(names, matches.ratios, matches.mutual, M)
         with _Timer(timings, "prune"):
-            out = pruner(xn, model_img0, model_img1)
+            out = pruner(xn, model_img0, model_img1, side=side) if names else pruner(xn, model_img0, model_img1)
         scores = np.asarray(out.scores, np.float32).reshape(M)
         if rob is None:
             E = np.asarray(out.E, np.float64).reshape(3, 3)
@@ -318,7 +322,9 @@ class TwoViewEstimator:
     """The whole flow, reusable across pairs (features cached, the pruner loaded once).
 
     Images are file paths or arrays ((H, W, 3) uint8 **RGB**, or grey); intrinsics are
-    Camera objects, (3, 3) arrays or intrinsics files.
+    Camera objects, (3, 3) arrays or intrinsics files. ``max_size``: SIFT runs on images
+    shrunk to this longer side (``features.DEFAULT_MAX_SIZE``; 0 = full size); keypoints and
+    intrinsics stay in the original pixels.
     """
 
     def __init__(
@@ -334,13 +340,16 @@ class TwoViewEstimator:
         num_features: int = SIFT_NUM_FEATURES,
         cache: FeatureCache | None = None,
         pruner: Any = None,
+        max_size: int = DEFAULT_MAX_SIZE,
     ) -> None:
         parse_method(method)
         self.method = str(method).strip().lower()
         self.weights, self.backend, self.device, self.onnx = weights, backend, device, onnx
         self.threshold, self.prob, self.max_iters = float(threshold), float(prob), int(max_iters)
         self.num_features = int(num_features)
-        self.cache = cache if cache is not None else FeatureCache(num_features=num_features)
+        self.cache = cache if cache is not None else FeatureCache(num_features=num_features,
+                                                                  max_size=max_size)
+        self.max_size = self.cache.max_size
         self._pruner = pruner
 
     @property
@@ -356,7 +365,7 @@ class TwoViewEstimator:
             return self.cache.get(img, timings=timings)
         t = {} if timings is None else timings
         with _Timer(t, "sift"):
-            return extract(to_rgb_uint8(img), self.num_features)
+            return extract(to_rgb_uint8(img), self.num_features, self.max_size)
 
     def estimate(self, img0: Any, img1: Any, K0: CameraLike, K1: CameraLike | None = None,
                  method: str | None = None) -> PoseResult:

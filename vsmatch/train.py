@@ -52,6 +52,10 @@ __all__ = ["TrainConfig", "open_source", "DataStream", "collate", "train", "vali
            "save_weights", "load_state", "parameter_digest"]
 
 VAL_INLIER_TH = 3e-5  # official AUC-path inlier mask on y_hat (config.thr)
+# What picks best.safetensors: the network's own E ("e_hat", the official criterion) or PoseLib
+# on the matches the network keeps ("kept_poselib", what the default method vsformer+poselib
+# does; 1 px, the default threshold).
+VAL_SELECT = ("e_hat", "kept_poselib")
 LOG_FIELDS = ["step", "epoch", "wall_s", "ms_step", "lr", "n_points", "total", "cls",
               "cls0", "cls1", "cls2", "cls3", "cls4", "ess", "ess_on", "skipped"]
 
@@ -82,6 +86,9 @@ class TrainConfig:
     log_every: int = 10
     variant: str = "default"
     image_root: str | None = None  # for official dumps' relative image paths
+    side_inputs: list[str] = field(default_factory=list)  # vsmatch.side names
+    init: str | None = None  # weights to start from (side-input columns added as zeros)
+    select: str = "e_hat"  # validation figure that picks best.safetensors (VAL_SELECT)
 
     def resolved_lr(self, world: int) -> float:
         return self.lr if self.lr is not None else 1e-3 * self.batch * world / 32
@@ -157,32 +164,36 @@ class DataStream:
         return step * batch * world / len(self)
 
 
-def collate(items: Sequence[dict], num_points: int | None, rng: np.random.Generator) -> dict[str, Tensor]:
-    """Stack pairs into a batch: x (B,1,N,4), y (B,N), virt (B,400,4), img0/img1 (B,3,120,160).
+def collate(items: Sequence[dict], num_points: int | None, rng: np.random.Generator,
+            side_inputs: Sequence[str] = ()) -> dict[str, Tensor]:
+    """Stack pairs into a batch: x (B,1,N,4+k), y (B,N), virt (B,400,4), img0/img1 (B,3,120,160);
+    the k columns after the coordinates are ``side_inputs`` (:func:`vsmatch.side.side_array`).
 
     N = the batch's minimum N (official collate_fn), capped at ``num_points``; a pair with more
     points is subsampled without replacement (a batch of one at its own N is left untouched,
     as in the official loader).
     """
+    from vsmatch.side import side_array
+
     n_min = min(len(it["xs"]) for it in items)
     n = n_min if num_points is None else min(n_min, int(num_points))
     xs, ys = [], []
     for it in items:
         m = len(it["xs"])
-        if m > n:
-            sel = rng.choice(m, n, replace=False)
-            xs.append(it["xs"][sel])
-            ys.append(it["ys"][sel])
-        else:
-            xs.append(it["xs"])
-            ys.append(it["ys"])
-    return {
+        sel = rng.choice(m, n, replace=False) if m > n else slice(None)
+        x = it["xs"]
+        if side_inputs:
+            x = np.concatenate([x, side_array(side_inputs, it.get("ratios"), it.get("mutual"), m)], 1)
+        xs.append(x[sel])
+        ys.append(it["ys"][sel])
+    batch = {
         "x": torch.from_numpy(np.stack(xs).astype(np.float32)).unsqueeze(1),
         "y": torch.from_numpy(np.stack(ys).astype(np.float32)),
         "virt": torch.from_numpy(np.stack([it["virt"] for it in items]).astype(np.float32)),
         "img0": torch.from_numpy(np.stack([it["img0"] for it in items]).astype(np.float32)),
         "img1": torch.from_numpy(np.stack([it["img1"] for it in items]).astype(np.float32)),
     }
+    return batch
 
 
 # ----------------------------------------------------------------------------- validation
@@ -194,30 +205,53 @@ def _even_subset(n: int, k: int) -> list[int]:
     return sorted({int(round(v)) for v in np.linspace(0, n - 1, k)})
 
 
+def _pose_from_kept(it: dict, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """PoseLib at 1 px on the kept correspondences of a cache item (the default method's
+    robust stage): pixels are K x of the normalised (undistorted) points."""
+    from vsmatch import robust
+    from vsmatch.camera import Camera
+    from vsmatch.geometry import pose_from_essential
+
+    x = it["xs"].astype(np.float64)
+    idx = np.sort(kept)
+    cam0, cam1 = Camera(it["K0"]), Camera(it["K1"])
+    h = np.ones((len(idx), 1))
+    p0 = (np.concatenate([x[idx, :2], h], 1) @ cam0.K.T)[:, :2]
+    p1 = (np.concatenate([x[idx, 2:], h], 1) @ cam1.K.T)[:, :2]
+    E, inl = robust.estimate_essential(p0, p1, cam0, cam1, "poselib", threshold=1.0)
+    if E is None:
+        raise np.linalg.LinAlgError("no E")
+    R, t, _ = pose_from_essential(E, x[idx, :2], x[idx, 2:], inl)
+    return R, t
+
+
 @torch.no_grad()
 def validate(net: torch.nn.Module, caches: Sequence[PairCache], max_pairs: int = 40,
              device: str = "cpu") -> dict[str, dict[str, float]]:
-    """AUC@5/10/20 (fractions) of the network's own E per validation cache.
+    """AUC@5/10/20 (fractions) per validation cache, of the network's own E and of PoseLib on
+    the matches the network keeps (``kp_auc5`` ..., the default method's robust stage).
 
-    Each pair at its full N, batch 1, eval mode. Pose: cheirality over the four candidates of
-    e_hat with the points y_hat < 3e-5 voting (the official AUC path); when fewer than 5 pass,
-    the 10 % lowest-y_hat points vote instead (an untrained network rarely reaches 3e-5, and a
-    pair with no vote would otherwise only say "failure"). Returns {name: {auc5, auc10, auc20,
-    pairs, median_err}} plus "mean": {auc5, auc10, auc20} averaged over the sources.
+    Each pair at its full N, batch 1, eval mode. Network E: cheirality over the four candidates
+    of e_hat with the points y_hat < 3e-5 voting (the official AUC path); when fewer than 5
+    pass, the 10 % lowest-y_hat points vote instead (an untrained network rarely reaches 3e-5,
+    and a pair with no vote would otherwise only say "failure"). Returns {name: {auc5, auc10,
+    auc20, kp_auc5, kp_auc10, kp_auc20, pairs, median_err}} plus "mean" over the sources.
     """
     from vsmatch.errors import DegenerateGeometryError
     from vsmatch.evaluate import pose_auc
     from vsmatch.geometry import pose_error_deg, pose_from_essential
+    from vsmatch.runtime.torch_backend import scores_from_output
 
     was_training = net.training
     net.eval()
+    side_inputs = net.config.side_inputs
     res: dict[str, dict[str, float]] = {}
     try:
         for cache in caches:
-            errs = []
+            errs, kp_errs = [], []
             for i in _even_subset(len(cache), max_pairs):
                 it = cache[i]
-                b = collate([it], None, np.random.default_rng(0))
+                b = collate([it], None, np.random.default_rng(0), side_inputs)
                 out = net(b["x"].to(device), b["img0"].to(device), b["img1"].to(device))
                 E = out["e_hat"][0].double().cpu().numpy().reshape(3, 3)
                 yh = out["y_hat"][0].double().cpu().numpy()
@@ -227,20 +261,25 @@ def validate(net: torch.nn.Module, caches: Sequence[PairCache], max_pairs: int =
                     k = max(5, len(yh) // 10)
                     mask = np.zeros(len(yh), bool)
                     mask[np.argsort(yh, kind="stable")[:k]] = True
-                try:
-                    R, t, _ = pose_from_essential(E, x[:, :2], x[:, 2:], mask)
-                    e = pose_error_deg(R, t, it["R"], it["t"])
-                except (DegenerateGeometryError, np.linalg.LinAlgError):
-                    e = float("inf")
-                errs.append(e if np.isfinite(e) else float("inf"))
+                for target, solve in ((errs, lambda: pose_from_essential(E, x[:, :2], x[:, 2:], mask)[:2]),
+                                      (kp_errs, lambda: _pose_from_kept(it, scores_from_output(out, len(x))[1]))):
+                    try:
+                        R, t = solve()
+                        e = pose_error_deg(R, t, it["R"], it["t"])
+                    except (DegenerateGeometryError, VsmatchError, np.linalg.LinAlgError):
+                        e = float("inf")
+                    target.append(e if np.isfinite(e) else float("inf"))
             a5, a10, a20 = pose_auc(errs)
+            k5, k10, k20 = pose_auc(kp_errs)
             name = Path(cache.path).stem
-            res[name] = {"auc5": a5, "auc10": a10, "auc20": a20, "pairs": float(len(errs)),
+            res[name] = {"auc5": a5, "auc10": a10, "auc20": a20,
+                         "kp_auc5": k5, "kp_auc10": k10, "kp_auc20": k20, "pairs": float(len(errs)),
                          "median_err": float(np.median(errs)) if errs else float("inf")}
     finally:
         net.train(was_training)
     if res:
-        res["mean"] = {k: float(np.mean([v[k] for v in res.values()])) for k in ("auc5", "auc10", "auc20")}
+        keys = ("auc5", "auc10", "auc20", "kp_auc5", "kp_auc10", "kp_auc20")
+        res["mean"] = {k: float(np.mean([v[k] for v in res.values()])) for k in keys}
     return res
 
 
@@ -357,7 +396,7 @@ def train(cfg: TrainConfig, resume: bool = False, console: Any = None) -> dict[s
     CUDA and gloo on the CPU, the model is wrapped in DistributedDataParallel
     (find_unused_parameters=True, as the official script) and only rank 0 writes files.
     """
-    from vsmatch.model import VSFormer, VSFormerConfig
+    from vsmatch.model import VSFormer, VSFormerConfig, load, with_side_inputs
 
     rank, world, local = _dist_info()
     distributed = world > 1
@@ -370,6 +409,10 @@ def train(cfg: TrainConfig, resume: bool = False, console: Any = None) -> dict[s
             torch.cuda.set_device(torch.device(device))
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
+    if not device.startswith("cuda"):
+        from vsmatch.runtime.torch_backend import tune_malloc
+
+        tune_malloc()  # the step's large temporaries are re-faulted from fresh mmaps otherwise
     if distributed and not dist.is_initialized():
         dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
     is_main = rank == 0
@@ -388,8 +431,16 @@ def train(cfg: TrainConfig, resume: bool = False, console: Any = None) -> dict[s
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
-    vcfg = VSFormerConfig() if cfg.variant == "default" else VSFormerConfig.light()
+    if cfg.select not in VAL_SELECT:
+        raise InputError(f"unknown --select {cfg.select!r} (choose from {', '.join(VAL_SELECT)})")
+    vcfg = VSFormerConfig(variant=cfg.variant, side_inputs=tuple(cfg.side_inputs))
     net = VSFormer(vcfg).to(device)
+    if cfg.init:
+        # Start from trained weights; added side-input columns are zero (same function).
+        start = with_side_inputs(load(cfg.init), vcfg.side_inputs)
+        if start.config != vcfg:
+            raise InputError(f"--init {cfg.init}: its config {start.config} does not match the run's {vcfg}")
+        net.load_state_dict(start.state_dict())
     net.train()
     lr = cfg.resolved_lr(world)
     opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=0.0)
@@ -456,11 +507,13 @@ def train(cfg: TrainConfig, resume: bool = False, console: Any = None) -> dict[s
             return
         if is_main:
             res = validate(net, val_caches, cfg.val_pairs, device)
-            mean = res["mean"]["auc5"]
+            key = "auc5" if cfg.select == "e_hat" else "kp_auc5"
+            mean = res["mean"][key]
             for name, r in res.items():
-                _append_csv(out / "val.csv", ["step", "source", "auc5", "auc10", "auc20", "pairs", "median_err"],
+                _append_csv(out / "val.csv", ["step", "source", "auc5", "auc10", "auc20", "kp_auc5",
+                                              "kp_auc10", "kp_auc20", "pairs", "median_err"],
                             {"step": step, "source": name, **r})
-            msg = " ".join(f"{k}={v['auc5']:.3f}" for k, v in res.items())
+            msg = " ".join(f"{k}={v['auc5']:.3f}/{v['kp_auc5']:.3f}" for k, v in res.items())
             improved = mean > best["auc5"]
             if improved:
                 best = {"auc5": mean, "step": step}
@@ -468,7 +521,7 @@ def train(cfg: TrainConfig, resume: bool = False, console: Any = None) -> dict[s
                     "step": str(step), "val_auc5_mean": f"{mean:.4f}",
                     "val": {k: {kk: round(vv, 4) for kk, vv in v.items()} for k, v in res.items()},
                     "train_config": asdict(cfg)})
-            _say(f"[val] step {step}: AUC@5 {msg}" + ("  (best)" if improved else ""))
+            _say(f"[val] step {step}: AUC@5 network E / kept+PoseLib {msg}" + ("  (best)" if improved else ""))
         if distributed:
             dist.barrier()
 
@@ -499,7 +552,8 @@ def train(cfg: TrainConfig, resume: bool = False, console: Any = None) -> dict[s
             t0 = time.time()
             idx = stream.batch_indices(step, cfg.batch, rank, world)
             items = [stream.data[i] for i in idx]
-            b = collate(items, cfg.num_points, np.random.default_rng([cfg.seed, step, rank]))
+            b = collate(items, cfg.num_points, np.random.default_rng([cfg.seed, step, rank]),
+                        vcfg.side_inputs)
             b = {k: v.to(device) for k, v in b.items()}
             res = model(b["x"], b["img0"], b["img1"])
             loss, terms = loss_fn(res, b["y"], b["virt"], step)

@@ -21,6 +21,7 @@ import numpy as np
 from vsmatch.data.cache import PairRecord, make_record, write_cache
 from vsmatch.data.pairs import PairInfo, read_distortion_header, read_pairs
 from vsmatch.errors import InputError, VsmatchError
+from vsmatch.features import DEFAULT_MAX_SIZE
 
 __all__ = ["filter_pairs", "build_real", "build_synth", "synth_one"]
 
@@ -59,6 +60,7 @@ def build_real(
     feature_cache: str | Path | None = None,
     min_matches: int = 64,
     progress: Progress | None = None,
+    max_size: int = DEFAULT_MAX_SIZE,
 ) -> tuple[Path, int, list[str]]:
     """Turn a pairs file with ground truth into a training cache.
 
@@ -77,7 +79,7 @@ def build_real(
         raise InputError(f"no pairs left in {pairs_path} after filtering")
     cam_file = Path(cameras) if cameras is not None else root / "cameras.txt"
     dist = read_distortion_header(cam_file) if cam_file.is_file() else None
-    fc = FeatureCache(feature_cache)
+    fc = FeatureCache(feature_cache, max_size=max_size)
     records: list[PairRecord] = []
     skipped: list[str] = []
     for i, p in enumerate(pairs):
@@ -113,20 +115,22 @@ def build_real(
     return write_cache(out, records, source=src), len(records), skipped
 
 
-def synth_one(seed: int, index: int, max_tries: int = 20) -> PairRecord:
-    """Synthetic pair ``index`` of the dataset with ``seed`` (retries inside its own stream)."""
+def synth_one(seed: int, index: int, max_tries: int = 20, style: str = "default") -> PairRecord:
+    """Synthetic pair ``index`` of the dataset with ``seed`` (retries inside its own stream);
+    style "hard" draws from ``vsmatch.data.synth.hard_scene`` (its own stream)."""
     from vsmatch.data.synth import synth_pair
 
-    rng = np.random.default_rng([seed, index])
+    rng = np.random.default_rng([seed, index] if style == "default" else [seed, index, 1])
     for _ in range(max_tries):
-        r = synth_pair(rng, index)
+        r = synth_pair(rng, index, style=style)
         if r is not None:
             return r[0]
     raise InputError(f"synthetic pair {index}: no usable scene in {max_tries} tries")
 
 
-def _synth_star(args: tuple[int, int]) -> PairRecord:
-    return synth_one(*args)
+def _synth_star(args: tuple[int, int, str]) -> PairRecord:
+    seed, index, style = args
+    return synth_one(seed, index, style=style)
 
 
 def build_synth(
@@ -135,11 +139,13 @@ def build_synth(
     seed: int = 0,
     workers: int = 1,
     progress: Progress | None = None,
+    style: str = "default",
 ) -> tuple[Path, int]:
-    """Render ``num_pairs`` synthetic pairs into a training cache. Returns (path, pairs)."""
+    """Render ``num_pairs`` synthetic pairs (``style`` "default" or "hard") into a training
+    cache. Returns (path, pairs)."""
     if num_pairs < 1:
         raise InputError("--pairs must be at least 1")
-    jobs = [(seed, i) for i in range(num_pairs)]
+    jobs = [(seed, i, style) for i in range(num_pairs)]
     records: list[PairRecord] = []
     if workers > 1:
         with ProcessPoolExecutor(workers) as ex:
@@ -152,5 +158,6 @@ def build_synth(
             records.append(_synth_star(job))
             if progress:
                 progress(i + 1, num_pairs)
-    src = f"synthetic multi-plane scenes, seed={seed}, pairs={num_pairs}"
+    src = f"synthetic multi-plane scenes, seed={seed}, pairs={num_pairs}" + \
+        ("" if style == "default" else f", style={style}")
     return write_cache(out, records, source=src), len(records)

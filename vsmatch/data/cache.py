@@ -262,18 +262,22 @@ class PairCache:
         return int(self.offsets[i + 1] - self.offsets[i])
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray | str]:
-        """Pair i as a dict: xs (N,4), ys (N,), virt (400,4), E, R, t, img0, img1 (3,120,160)
-        float32 0-255, name0, name1."""
+        """Pair i as a dict: xs (N,4), ys (N,), ratios (N,), mutual (N,), virt (400,4), E, R,
+        t, K0, K1, img0, img1 (3,120,160) float32 0-255, name0, name1."""
         if not 0 <= i < len(self):
             raise IndexError(i)
         a, b = int(self.offsets[i]), int(self.offsets[i + 1])
         return {
             "xs": self.xs[a:b],
             "ys": self.ys[a:b],
+            "ratios": self.ratios[a:b],
+            "mutual": self.mutual[a:b],
             "virt": self.virt[i],
             "E": self.E[i],
             "R": self.R[i],
             "t": self.t[i],
+            "K0": self.K0[i],
+            "K1": self.K1[i],
             "img0": self.img0[i].astype(np.float32),
             "img1": self.img1[i].astype(np.float32),
             "name0": self.name0[i],

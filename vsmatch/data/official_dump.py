@@ -155,9 +155,12 @@ class OfficialDump:
             raise InputError(f"{self.path} pair {k}: {len(xs)} xs but {len(ys)} ys")
         E = essential_from_Rt(R, t)
         p0, p1 = self.image_paths(i)
+        side = {name: np.asarray(f[key][k][()]).reshape(-1) for name, key in
+                (("ratios", "ratios"), ("mutual", "mutuals")) if key in f and k in f[key]}
         return {
             "xs": xs,
             "ys": ys,
+            **side,
             "virt": virtual_points(E),
             "E": E,
             "R": R,

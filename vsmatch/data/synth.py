@@ -10,6 +10,11 @@ from a mip level matched to the pixel footprint, then get per-view lighting (gai
 per-plane shading), blur and sensor noise. The textures are procedural (multi-octave value
 noise, random colour mixing and random shapes); nothing is read from disk.
 
+``style="hard"`` draws, per pair, one of the cases where the default mix and real photos differ
+(``HARD_KINDS``): a scene dominated by one plane, an indoor room (floor, ceiling and walls, weak
+and repeated textures) with boxes, a strong roll about the optical axis, a wide baseline with
+little overlap (few inliers), each rendered at 640x480 or, one pair in four, at 1280x960.
+
 The front end is then exactly the one of inference (``vsmatch.features``: SIFT-2000, 1-NN,
 ``model_image``), and the ground truth is exact: x_cam1 = R x_cam0 + t.
 """
@@ -22,9 +27,12 @@ import numpy as np
 
 from vsmatch.data.cache import PairRecord, make_record
 
-__all__ = ["Plane", "Scene", "random_scene", "render", "true_correspondences", "synth_pair"]
+__all__ = ["Plane", "Scene", "random_scene", "hard_scene", "render", "true_correspondences",
+           "synth_pair", "STYLES", "HARD_KINDS"]
 
 WIDTH, HEIGHT = 640, 480
+STYLES = ("default", "hard")
+HARD_KINDS = ("plane", "room", "roll", "wide")
 
 
 # ----------------------------------------------------------------------------- textures
@@ -43,6 +51,23 @@ def _value_noise(rng: np.random.Generator, size: int, octaves: int = 6) -> np.nd
     out /= amp_total
     out -= out.min()
     return out / max(float(out.max()), 1e-6)
+
+
+def weak_repeated_texture(rng: np.random.Generator, size: int = 512) -> np.ndarray:
+    """An indoor-like texture: a small random tile repeated (tiles, bricks, wallpaper), at low
+    contrast around a mid grey, with fine grain. (size,size,3) uint8 RGB. Repeated patterns
+    make nearest-neighbour matches ambiguous, as on real walls and floors."""
+    tile = int(rng.choice([32, 64, 128]))
+    patch = random_texture(rng, tile).astype(np.float32)
+    reps = size // tile
+    img = np.tile(patch, (reps, reps, 1))
+    if rng.random() < 0.5:  # brick offset: every other row of tiles shifted by half a tile
+        for r in range(1, reps, 2):
+            img[r * tile:(r + 1) * tile] = np.roll(img[r * tile:(r + 1) * tile], tile // 2, axis=1)
+    contrast = rng.uniform(0.15, 0.6)
+    img = 128.0 + rng.uniform(-40, 60) + (img - img.mean()) * contrast
+    img += rng.normal(0, rng.uniform(1, 4), img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
 
 
 def random_texture(rng: np.random.Generator, size: int = 512) -> np.ndarray:
@@ -153,7 +178,7 @@ def _random_K(rng: np.random.Generator, w: int, h: int) -> np.ndarray:
     )
 
 
-def _make_plane(rng, centre, normal, half, texel) -> Plane:
+def _make_plane(rng, centre, normal, half, texel, weak: bool = False) -> Plane:
     n = normal / np.linalg.norm(normal)
     helper = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
     a = np.cross(helper, n)
@@ -161,7 +186,7 @@ def _make_plane(rng, centre, normal, half, texel) -> Plane:
     b = np.cross(n, a)
     ang = rng.uniform(0, 2 * np.pi)  # random in-plane texture rotation
     a, b = np.cos(ang) * a + np.sin(ang) * b, -np.sin(ang) * a + np.cos(ang) * b
-    tex = random_texture(rng, 512)
+    tex = weak_repeated_texture(rng, 512) if weak else random_texture(rng, 512)
     pyr = [tex]
     for _ in range(5):
         pyr.append(cv2.pyrDown(pyr[-1]))
@@ -208,6 +233,78 @@ def random_scene(rng: np.random.Generator, size: tuple[int, int] = (WIDTH, HEIGH
         R1 = _look_at(C1, focus + rng.normal(0, 0.3, 3), np.array([0, -1.0, 0]),
                       rng.normal(0, np.deg2rad(6)))
     return Scene(planes, K0, K1, R0, C0, R1, C1, size)
+
+
+def _orbit(rng, focus: np.ndarray, rel_base: tuple[float, float], roll_sd: float):
+    """Camera 1 orbiting ``focus`` at a baseline of rel_base x |focus|; returns (R1, C1)."""
+    d = rng.normal(0, 1, 3)
+    d[2] *= 0.4
+    C1 = d / np.linalg.norm(d) * np.linalg.norm(focus) * rng.uniform(*rel_base)
+    R1 = _look_at(C1, focus + rng.normal(0, 0.2, 3), np.array([0, -1.0, 0]), rng.normal(0, roll_sd))
+    return R1, C1
+
+
+def hard_scene(rng: np.random.Generator, kind: str | None = None) -> Scene:
+    """One scene of ``HARD_KINDS`` (random when ``kind`` is None), 640x480 or 1280x960."""
+    kind = kind if kind is not None else str(rng.choice(HARD_KINDS))
+    if kind not in HARD_KINDS:
+        raise ValueError(f"unknown hard scene kind {kind!r} (expected one of {HARD_KINDS})")
+    size = (1280, 960) if rng.random() < 0.25 else (WIDTH, HEIGHT)
+    w, h = size
+    if kind in ("roll", "wide"):
+        scene = random_scene(rng, size)
+        focus = np.array([rng.normal(0, 0.5), rng.normal(0, 0.3), rng.uniform(3.0, 9.0)])
+        if kind == "roll":  # strong in-plane rotation (a phone turned, a drone yawing)
+            R1, C1 = _orbit(rng, focus, (0.04, 0.3), 0.0)
+            R1 = _rotation(np.array([0, 0, 1.0]), rng.uniform(np.deg2rad(30), np.pi) * rng.choice([-1, 1])) @ R1
+        else:  # wide baseline: little overlap, so few of the NN matches are right
+            R1, C1 = _orbit(rng, focus, (0.45, 0.9), np.deg2rad(10))
+        scene.R1, scene.C1 = R1, C1
+        return scene
+    K0 = _random_K(rng, w, h)
+    K1 = K0.copy() if rng.random() < 0.7 else _random_K(rng, w, h)
+    planes: list[Plane] = []
+    if kind == "plane":
+        # One plane fills the view (a facade, a wall, a table top); one small object may stand
+        # off it: nearly a homography, where the eight-point solve is close to degenerate.
+        d = rng.uniform(3.0, 15.0)
+        n = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), -1.0])
+        planes.append(_make_plane(rng, [0, 0, d], n, [np.inf, np.inf], d / rng.uniform(300, 900),
+                                  weak=rng.random() < 0.3))
+        if rng.random() < 0.6:
+            c = np.linalg.inv(K0) @ np.array([rng.uniform(0.2, 0.8) * w, rng.uniform(0.2, 0.8) * h, 1.0])
+            c = c * d * rng.uniform(0.6, 0.9)
+            ext = d * rng.uniform(0.05, 0.15, 2)
+            planes.append(_make_plane(rng, c, -c / np.linalg.norm(c) + rng.normal(0, 0.3, 3), ext,
+                                      float(2 * ext.max() / 512)))
+        R1, C1 = _orbit(rng, np.array([0.0, 0.0, d]), (0.05, 0.4), np.deg2rad(8))
+    else:  # room: the cameras inside a box, weak / repeated textures, a few boxes on the floor
+        W_, H_, D_ = rng.uniform(3, 7), rng.uniform(2.4, 3.2), rng.uniform(4, 9)
+        floor_y = rng.uniform(1.2, 1.7)  # camera height above the floor (y points down)
+        walls = [  # (centre, normal towards the inside)
+            ([0, floor_y, D_ / 2], [0, -1.0, 0]),  # floor
+            ([0, floor_y - H_, D_ / 2], [0, 1.0, 0]),  # ceiling
+            ([0, 0, D_], [0, 0, -1.0]),  # back wall
+            ([-W_ / 2, 0, D_ / 2], [1.0, 0, 0]),  # left wall
+            ([W_ / 2, 0, D_ / 2], [-1.0, 0, 0]),  # right wall
+            ([0, 0, -1.5], [0, 0, 1.0]),  # wall behind the cameras
+        ]
+        for c, nrm in walls:
+            planes.append(_make_plane(rng, c, nrm, [np.inf, np.inf], rng.uniform(0.004, 0.02),
+                                      weak=rng.random() < 0.8))
+        for _ in range(int(rng.integers(1, 4))):  # boxes: a front and a top face each
+            bx, bz = rng.uniform(-W_ / 3, W_ / 3), rng.uniform(1.5, D_ - 0.5)
+            s_ = rng.uniform(0.3, 0.9)
+            planes.append(_make_plane(rng, [bx, floor_y - s_ / 2, bz - s_ / 2], [0, 0, -1.0],
+                                      [s_ / 2, s_ / 2], s_ / 512, weak=rng.random() < 0.5))
+            planes.append(_make_plane(rng, [bx, floor_y - s_, bz], [0, -1.0, 0],
+                                      [s_ / 2, s_ / 2], s_ / 512, weak=rng.random() < 0.5))
+        focus = np.array([rng.normal(0, 0.5), rng.normal(0, 0.3), rng.uniform(0.5, 0.9) * D_])
+        _, C1 = _orbit(rng, focus, (0.05, 0.35), 0.0)
+        # Keep camera 1 inside the room, then aim it at the focus point again.
+        C1 = np.clip(C1, [-W_ / 2 + 0.3, floor_y - H_ + 0.3, -1.2], [W_ / 2 - 0.3, floor_y - 0.3, D_ - 1.0])
+        R1 = _look_at(C1, focus + rng.normal(0, 0.2, 3), np.array([0, -1.0, 0]), rng.normal(0, np.deg2rad(5)))
+    return Scene(planes, K0, K1, np.eye(3), np.zeros(3), R1, C1, size)
 
 
 # ----------------------------------------------------------------------------- rendering
@@ -320,9 +417,11 @@ def true_correspondences(
 
 
 def synth_pair(
-    rng: np.random.Generator, index: int = 0, num_features: int = 2000, min_matches: int = 200
+    rng: np.random.Generator, index: int = 0, num_features: int = 2000, min_matches: int = 200,
+    style: str = "default",
 ) -> tuple[PairRecord, Scene, tuple[np.ndarray, np.ndarray]] | None:
-    """Render one scene, run the inference front end on it and label the NN matches.
+    """Render one scene (``random_scene``, or ``hard_scene`` for style "hard"), run the
+    inference front end on it and label the NN matches.
 
     Returns (record, scene, (depth0, depth1)), or None when the pair is unusable (too few
     matches or too few geometric inliers among them, e.g. no overlap).
@@ -330,7 +429,9 @@ def synth_pair(
     from vsmatch.camera import Camera, normalize_points
     from vsmatch.features import detect, match_nn, model_image
 
-    scene = random_scene(rng)
+    if style not in STYLES:
+        raise ValueError(f"unknown synthetic style {style!r} (expected one of {STYLES})")
+    scene = hard_scene(rng) if style == "hard" else random_scene(rng)
     img0, depth0 = render(scene, 0, rng)
     img1, depth1 = render(scene, 1, rng)
     f0, f1 = detect(img0, num_features), detect(img1, num_features)
@@ -348,7 +449,8 @@ def synth_pair(
     R, t = scene.relative_pose()
     rec = make_record(
         xs, R, t, scene.K0, scene.K1, model_image(img0), model_image(img1),
-        name0=f"synth{index:06d}_0", name1=f"synth{index:06d}_1",
+        name0=f"synth{'_hard' if style == 'hard' else ''}{index:06d}_0",
+        name1=f"synth{'_hard' if style == 'hard' else ''}{index:06d}_1",
         ratios=m.ratios, mutual=m.mutual,
     )
     if int((rec.ys < 1e-4).sum()) < 20:

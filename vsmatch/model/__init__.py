@@ -10,6 +10,8 @@ in eval mode.  See :class:`vsmatch.model.vsformer.VSFormer` for the input/output
                  length-similarity attention, pruning, inlier predictor
     vsformer.py  the whole network, its config, loading
 """
-from .vsformer import DEFAULT_WEIGHTS, INJECT_KEYS, MIN_POINTS, VSFormer, VSFormerConfig, load
+from .vsformer import (DEFAULT_WEIGHTS, INJECT_KEYS, MIN_POINTS, VSFormer, VSFormerConfig, load,
+                       with_side_inputs)
 
-__all__ = ["VSFormer", "VSFormerConfig", "load", "DEFAULT_WEIGHTS", "INJECT_KEYS", "MIN_POINTS"]
+__all__ = ["VSFormer", "VSFormerConfig", "load", "with_side_inputs", "DEFAULT_WEIGHTS", "INJECT_KEYS",
+           "MIN_POINTS"]

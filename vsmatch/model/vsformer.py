@@ -34,9 +34,11 @@ from ..geometry import symmetric_epipolar_distance, weighted_eight_point
 from .blocks import FastModule, LinearBN, ResBlock
 from .context import ContextFormer, gather_points
 from .fusion import VSFusion, VSFusionLight
+from ..side import check_side_inputs
 from .visual import VCExtractor
 
-__all__ = ["VSFormerConfig", "VSFormer", "load", "DEFAULT_WEIGHTS", "MIN_POINTS", "INJECT_KEYS"]
+__all__ = ["VSFormerConfig", "VSFormer", "load", "with_side_inputs", "DEFAULT_WEIGHTS", "MIN_POINTS",
+           "INJECT_KEYS"]
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "vsformer_default.safetensors"
 MIN_POINTS = 16
@@ -56,6 +58,9 @@ class VSFormerConfig:
     keep_ratio: share kept by each pruning (0.5 -> ``n // 2``).
     heads: attention heads of every TransformerLayer (the cross-attentions have one).
     cnn_channels, visual_hidden: ResNet layer1 width and the visual MLP's hidden width.
+    side_inputs: extra per-correspondence inputs of the first embedding (``vsmatch.side``:
+        "ratio", "mutual"); () is the official network (4 inputs), and what official
+        checkpoints load as.
     """
 
     variant: str = "default"
@@ -66,8 +71,10 @@ class VSFormerConfig:
     heads: int = 4
     cnn_channels: int = 64
     visual_hidden: int = 96
+    side_inputs: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "side_inputs", check_side_inputs(self.side_inputs))
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown VSFormer variant {self.variant!r} (expected one of {VARIANTS})")
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
@@ -103,7 +110,10 @@ class VSFormer(FastModule):
     """The VSFormer network (default or light variant).
 
     ``net(x, img1, img2, inject=None, intermediates=False)`` with
-        x (B, 1, N, 4) (or (B, N, 4)) normalised correspondences [x1, y1, x2, y2],
+        x (B, 1, N, 4 + k) (or (B, N, 4 + k)) normalised correspondences [x1, y1, x2, y2]
+            followed by the k = len(config.side_inputs) side columns (``vsmatch.side.side_array``; the
+            official OANet/VSFormer loader's convention: side information concatenated to xs).
+            Only the first embedding reads the side columns; k = 0 is the official network,
         img1, img2 (B, 3, H, W) (or the official (B, 1, 3, H, W)) raw RGB floats 0-255,
         inject: optional dict with any of ``knn_it1`` (B, N, 9), ``idx_prune1`` (B, N1),
             ``knn_it2`` (B, N1, 6), ``idx_prune2`` (B, N2) replacing the network's own discrete
@@ -131,7 +141,7 @@ class VSFormer(FastModule):
         cfg = config or VSFormerConfig()
         self.config = cfg
         C = cfg.channels
-        self.embed = LinearBN(4, C, act="gelu")  # official mlp0
+        self.embed = LinearBN(4 + len(cfg.side_inputs), C, act="gelu")  # official mlp0
         self.encoder1 = nn.ModuleList(ResBlock(C, C) for _ in range(4))  # resnet_blocks0
         self.context1 = ContextFormer(C, cfg.k[0], cfg.heads, cfg.keep_ratio, predict=False)  # iter0
         self.reembed = LinearBN(6, C, act="gelu")  # official mlp1
@@ -162,12 +172,14 @@ class VSFormer(FastModule):
         return sum(p.numel() for p in self.parameters())
 
     def _check_inputs(self, x: Tensor, img1: Tensor, img2: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        c = 4 + len(self.config.side_inputs)
+        what = "" if c == 4 else f" (4 coordinates + side inputs {self.config.side_inputs})"
         if x.dim() == 4:
             if x.shape[1] != 1:
-                raise ValueError(f"x must be (B, 1, N, 4), got {tuple(x.shape)}")
+                raise ValueError(f"x must be (B, 1, N, {c}){what}, got {tuple(x.shape)}")
             x = x[:, 0]
-        if x.dim() != 3 or x.shape[-1] != 4:
-            raise ValueError(f"x must be (B, 1, N, 4) or (B, N, 4), got {tuple(x.shape)}")
+        if x.dim() != 3 or x.shape[-1] != c:
+            raise ValueError(f"x must be (B, 1, N, {c}) or (B, N, {c}){what}, got {tuple(x.shape)}")
         if x.shape[1] < MIN_POINTS:
             raise TooFewMatchesError(
                 f"VSFormer needs at least {MIN_POINTS} correspondences, got {x.shape[1]}"
@@ -192,7 +204,8 @@ class VSFormer(FastModule):
         inject: dict[str, Tensor] | None = None,
         intermediates: bool = False,
     ) -> dict[str, Any]:
-        x, img1, img2 = self._check_inputs(x, img1, img2)
+        x_in, img1, img2 = self._check_inputs(x, img1, img2)
+        x = x_in[..., :4]  # coordinates; the side columns feed the first embedding only
         inj = dict(inject or {})
         unknown = set(inj) - set(INJECT_KEYS)
         if unknown:
@@ -200,7 +213,7 @@ class VSFormer(FastModule):
         inj = {k: v.to(x.device, torch.long) for k, v in inj.items()}
 
         # Stage 0: correspondence embedding.
-        f = self.embed(x)
+        f = self.embed(x_in)
         for blk in self.encoder1:
             f = blk(f)
         emb_it1 = f
@@ -326,3 +339,28 @@ def load(path: str | Path = "default", device: str | torch.device = "cpu") -> VS
         tensors, meta = read_safetensors(p)
         net = build_from_state_dict(tensors, config_from_metadata(meta, p), p)
     return net.to(device).eval()
+
+
+def with_side_inputs(net: VSFormer, side_inputs: tuple[str, ...] | list[str]) -> VSFormer:
+    """A copy of ``net`` whose first embedding also reads ``side_inputs``, computing the same
+    function: the new input columns of ``embed.linear`` start at zero, so the output does not
+    depend on them until training moves them. Columns ``net`` already has keep their weights;
+    dropping one is refused (it would change the function)."""
+    names = check_side_inputs(side_inputs)
+    have = net.config.side_inputs
+    if names == have:
+        return net
+    missing = [n for n in have if n not in names]
+    if missing:
+        raise WeightsError(f"the weights use side inputs {list(have)}; dropping {missing} is not supported")
+    new = VSFormer(dataclasses.replace(net.config, side_inputs=names)).to(
+        next(net.parameters()).device)
+    sd = net.state_dict()
+    w = sd["embed.linear.weight"]  # (C, 4 + len(have))
+    wide = w.new_zeros(w.shape[0], 4 + len(names))
+    wide[:, :4] = w[:, :4]
+    for j, n in enumerate(have):
+        wide[:, 4 + names.index(n)] = w[:, 4 + j]
+    sd["embed.linear.weight"] = wide
+    new.load_state_dict(sd, strict=True)
+    return new.train(net.training)

@@ -1,7 +1,8 @@
 """Pruner backends: VSFormer in PyTorch or onnxruntime behind one interface.
 
-A pruner is called as ``pruner(xn (N,4) float32, img0 (3,120,160) float32, img1)`` and
-returns a :class:`PrunerOutput`. The backends are imported only when asked for, so that
+A pruner is called as ``pruner(xn (N,4) float32, img0 (3,120,160) float32, img1, side=None)``
+and returns a :class:`PrunerOutput`; ``pruner.side_inputs`` names the (N, k) side columns its
+weights need (``vsmatch.side``; () for official weights, and then ``side`` is None). The backends are imported only when asked for, so that
 ``import vsmatch`` stays light and the ONNX backend runs without torch.
 """
 from __future__ import annotations
@@ -37,7 +38,25 @@ class PrunerOutput:
 
 
 class Pruner(Protocol):
-    def __call__(self, xn: np.ndarray, img0: np.ndarray, img1: np.ndarray) -> PrunerOutput: ...
+    side_inputs: tuple[str, ...]
+
+    def __call__(self, xn: np.ndarray, img0: np.ndarray, img1: np.ndarray,
+                 side: np.ndarray | None = None) -> PrunerOutput: ...
+
+
+def with_side(xn: np.ndarray, side: np.ndarray | None, side_inputs: tuple[str, ...]) -> np.ndarray:
+    """The network's x rows: (N, 4) coordinates followed by the (N, k) side columns."""
+    k = len(side_inputs)
+    if k == 0:
+        if side is not None and np.asarray(side).size:
+            raise VsmatchError("these weights take no side inputs")
+        return xn
+    side = None if side is None else np.asarray(side, np.float32)
+    if side is None or side.shape != (xn.shape[0], k):
+        got = None if side is None else side.shape
+        raise VsmatchError(f"these weights need side inputs {list(side_inputs)}: side must be "
+                           f"({xn.shape[0]}, {k}), got {got}")
+    return np.ascontiguousarray(np.concatenate([xn, side], axis=1), dtype=np.float32)
 
 
 def _load(module: str, name: str):

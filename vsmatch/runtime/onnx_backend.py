@@ -1,6 +1,6 @@
 """The onnxruntime pruner backend: the exported VSFormer graph, without PyTorch.
 
-``OnnxPruner(path)(xn (N,4), img0 (3,120,160), img1) -> PrunerOutput`` gives what
+``OnnxPruner(path)(xn (N,4), img0 (3,120,160), img1, side=None) -> PrunerOutput`` gives what
 :class:`vsmatch.runtime.torch_backend.TorchPruner` gives for the same weights (the graph is
 made by ``vsmatch export-onnx``; see :mod:`vsmatch.export` for its inputs and outputs).
 
@@ -18,11 +18,12 @@ import numpy as np
 
 from vsmatch.errors import InputError, TooFewMatchesError, VsmatchError, WeightsError
 from vsmatch.geometry import epipolar_distance
-from vsmatch.runtime import PrunerOutput
+from vsmatch.runtime import PrunerOutput, with_side
 
 __all__ = ["OnnxPruner", "GRAPH_INPUTS", "REQUIRED_OUTPUTS"]
 
-#: name -> (element type, shape); None is a dynamic dimension (the number of correspondences)
+#: name -> (element type, shape); None is a dynamic dimension (the number of correspondences);
+#: x has 4 + k columns for weights with k side inputs (metadata ``side_inputs``)
 GRAPH_INPUTS: dict[str, tuple[str, tuple[int | None, ...]]] = {
     "x": ("tensor(float)", (1, None, 4)),
     "image0": ("tensor(float)", (1, 3, 120, 160)),
@@ -66,6 +67,8 @@ class OnnxPruner:
             raise WeightsError(f"cannot load ONNX graph {p}: {_first_line(exc)}") from None
         self.path = p
         self.metadata: dict[str, str] = dict(self.session.get_modelmeta().custom_metadata_map)
+        self.side_inputs: tuple[str, ...] = tuple(
+            n for n in self.metadata.get("side_inputs", "").split(",") if n)
         self._check_signature()
         self.min_points = int(self.metadata.get("min_points", MIN_POINTS))
         self.output_names = [o.name for o in self.session.get_outputs()]
@@ -83,6 +86,8 @@ class OnnxPruner:
                 f"expected {sorted(GRAPH_INPUTS)} (export it with vsmatch export-onnx)"
             )
         for name, (dtype, shape) in GRAPH_INPUTS.items():
+            if name == "x":
+                shape = (1, None, 4 + len(self.side_inputs))
             arg = got[name]
             ok = arg.type == dtype and len(arg.shape) == len(shape) and all(
                 (want is None and not isinstance(have, int)) or have == want
@@ -112,7 +117,7 @@ class OnnxPruner:
         return d
 
     def run_graph(self, x: np.ndarray, image0: np.ndarray, image1: np.ndarray) -> dict[str, np.ndarray]:
-        """Raw graph outputs by name; x (1, N, 4), images (1, 3, 120, 160) float32."""
+        """Raw graph outputs by name; x (1, N, 4 + k), images (1, 3, 120, 160) float32."""
         feed = {"x": np.ascontiguousarray(x, np.float32),
                 "image0": np.ascontiguousarray(image0, np.float32),
                 "image1": np.ascontiguousarray(image1, np.float32)}
@@ -122,7 +127,8 @@ class OnnxPruner:
             raise VsmatchError(f"ONNX graph {self.path} failed to run: {_first_line(exc)}") from None
         return dict(zip(self.output_names, res))
 
-    def __call__(self, xn: np.ndarray, img0: np.ndarray, img1: np.ndarray) -> PrunerOutput:
+    def __call__(self, xn: np.ndarray, img0: np.ndarray, img1: np.ndarray,
+                 side: np.ndarray | None = None) -> PrunerOutput:
         xn = np.asarray(xn, np.float32)
         if xn.ndim != 2 or xn.shape[1] != 4:
             raise InputError(f"pruner input must be (N, 4) normalised correspondences, got {xn.shape}")
@@ -131,13 +137,14 @@ class OnnxPruner:
             raise TooFewMatchesError(f"VSFormer needs at least {self.min_points} correspondences, got {n}")
         if not np.isfinite(xn).all():
             raise InputError("pruner input holds NaN or infinite coordinates")
+        xs = with_side(xn, side, self.side_inputs)
         imgs = []
         for i, img in enumerate((img0, img1)):
             a = np.asarray(img, np.float32)
             if a.shape != GRAPH_INPUTS["image0"][1][1:]:
                 raise InputError(f"model image {i} must be (3, 120, 160) RGB 0-255, got {a.shape}")
             imgs.append(a[None])
-        r = self.run_graph(xn[None], imgs[0], imgs[1])
+        r = self.run_graph(xs[None], imgs[0], imgs[1])
         E = np.asarray(r["E"], np.float64).reshape(3, 3)
         # float64 from E, as the torch backend does (the graph's own float32 epi agrees to
         # float32 rounding; the export check compares the two).

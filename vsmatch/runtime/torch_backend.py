@@ -7,7 +7,7 @@ import torch
 from vsmatch.errors import VsmatchError
 from vsmatch.geometry import symmetric_epipolar_distance
 from vsmatch.model import VSFormer, load
-from vsmatch.runtime import PrunerOutput
+from vsmatch.runtime import PrunerOutput, with_side
 
 __all__ = ["TorchPruner", "scores_from_output", "tune_malloc"]
 
@@ -82,13 +82,16 @@ class TorchPruner:
         self.device = torch.device(device)
         net = weights if isinstance(weights, VSFormer) else load(weights, device=self.device)
         self.net = net.to(self.device).float().eval()
+        self.side_inputs: tuple[str, ...] = self.net.config.side_inputs
 
-    def __call__(self, xn: np.ndarray, img0: np.ndarray, img1: np.ndarray) -> PrunerOutput:
+    def __call__(self, xn: np.ndarray, img0: np.ndarray, img1: np.ndarray,
+                 side: np.ndarray | None = None) -> PrunerOutput:
         xn = np.asarray(xn, np.float32)
         if xn.ndim != 2 or xn.shape[1] != 4:
             raise VsmatchError(f"pruner input must be (N, 4) normalised correspondences, got {xn.shape}")
         n = xn.shape[0]
-        x = torch.from_numpy(np.ascontiguousarray(xn)).to(self.device).view(1, 1, n, 4)
+        xs = with_side(xn, side, self.side_inputs)
+        x = torch.from_numpy(np.ascontiguousarray(xs)).to(self.device).view(1, 1, n, xs.shape[1])
         i0 = torch.as_tensor(np.asarray(img0, np.float32), device=self.device)[None]
         i1 = torch.as_tensor(np.asarray(img1, np.float32), device=self.device)[None]
         with torch.inference_mode():

@@ -1,0 +1,16 @@
+#!/bin/sh
+# The side-input training campaign (issue 10): VSFormer with the Lowe ratio and the mutual-NN
+# flag as side inputs, started from the shipped step-900 weights (side columns at zero: the
+# same function at step 0), trained at N = 2000 as at inference, the best kept+PoseLib
+# validation checkpoint kept. Resumes exactly from runs/campaign/state.pt (see docs/training.md).
+#   sh training/campaign.sh            # start or resume
+cd "$(dirname "$0")/.." || exit 1
+export OMP_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE
+DATA=${CAMPAIGN_DATA:-cache/strecha_train.h5*2,cache/kitti_train.h5*2,cache/middlebury_dino_train.h5*2,cache/fox_pseudo_gt_train.h5}
+exec vsmatch train \
+  --data "$DATA" \
+  --val cache/strecha_val.h5,cache/kitti_val.h5,cache/middlebury_dino_val.h5 \
+  --out runs/campaign --steps 6000 --essential-warmup 0 --batch 4 --num-points 2000 \
+  --side-inputs ratio,mutual --init vsmatch/weights/vsformer_default.safetensors \
+  --select kept_poselib --val-every 100 --val-pairs 0 --save-every 25 --threads 1 --seed 1 \
+  --resume "$@"
