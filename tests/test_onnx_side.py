@@ -54,13 +54,19 @@ def test_graph_takes_the_side_columns(exported):
 
 
 def test_cli_pose_matches_the_torch_backend(exported, example_pair, tmp_path):
+    """Both backends through ``vsmatch pair``: the same per-match scores up to float32 near-ties
+    (random weights have many; see tests/test_onnx_export.py) and nearly the same pose (a kept
+    set that differs by a near-tie can move MAGSAC's answer slightly)."""
     w, onnx = exported
-    poses = {}
+    poses, scores = {}, {}
     for backend in ("torch", "onnx"):
         out = tmp_path / f"{backend}.json"
         p = run_cli("pair", example_pair / "image0.png", example_pair / "image1.png",
                     "--K", example_pair / "K.txt", "--method", "vsformer+magsac", "--weights", w,
                     "--backend", backend, "--onnx", onnx, "--json", out, "-q")
         assert p.returncode == 0, p.stderr
-        poses[backend] = np.array(json.loads(out.read_text())["R"])
-    assert rotation_error_deg(poses["onnx"], poses["torch"]) < 0.1
+        doc = json.loads(out.read_text())
+        poses[backend], scores[backend] = np.array(doc["R"]), np.array(doc["scores"])
+    differ = np.abs(scores["onnx"] - scores["torch"]) > 1e-3
+    assert differ.mean() < 0.02, differ.mean()
+    assert rotation_error_deg(poses["onnx"], poses["torch"]) < 0.5

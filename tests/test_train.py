@@ -14,7 +14,8 @@ import torch
 
 from vsmatch.data.build import synth_one
 from vsmatch.data.cache import PairCache, make_record, write_cache
-from vsmatch.train import DataStream, TrainConfig, collate, load_state, train, validate
+from vsmatch.errors import InputError
+from vsmatch.train import DataStream, TrainConfig, collate, load_state, save_weights, train, validate
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -147,3 +148,36 @@ def test_max_minutes_stops_and_saves_a_resumable_state(tiny_cache, tmp_path):
     assert load_state(tmp_path / "t" / "state.pt")["step"] == 1
     s = train(_cfg(tiny_cache, tmp_path / "t", steps=2), resume=True)
     assert s["step"] == 2 and len(_rows(tmp_path / "t" / "log.csv")) == 2
+
+
+def test_side_input_run_from_init_weights_and_snapshot_resume(tiny_cache, tmp_path):
+    """--init + side inputs: step 0 is the init network's function; the compact snapshot
+    (weights + step, no Adam moments) resumes with a linear lr warm-up."""
+    from safetensors import safe_open
+
+    from vsmatch.model import VSFormer, VSFormerConfig, load
+
+    torch.manual_seed(5)
+    init = save_weights(VSFormer(VSFormerConfig()), tmp_path / "init.safetensors")
+    cfg = _cfg(tiny_cache, tmp_path / "a", steps=2, side_inputs=["ratio", "mutual"], init=str(init),
+               lr=1e-3, lr_warmup=4, val=[str(tiny_cache)], val_every=2, val_pairs=2,
+               select="kept_poselib")
+    train(cfg)
+    net = load(tmp_path / "a" / "last.safetensors")
+    assert net.config.side_inputs == ("ratio", "mutual")
+    snap = tmp_path / "a" / "snapshot.safetensors"
+    with safe_open(str(snap), "pt") as fh:
+        meta = fh.metadata()
+        assert meta["format"] == "vsmatch.train-snapshot" and meta["step"] == "2"
+    val = _rows(tmp_path / "a" / "val.csv")
+    assert {"kp_auc5", "auc5"} <= set(val[0]) and float(val[-1]["kp_auc5"]) >= 0
+    # Resume in a new folder from the snapshot: steps continue at 2 with lr ramping 1/4, 2/4.
+    cfg_b = _cfg(tiny_cache, tmp_path / "b", steps=4, side_inputs=["ratio", "mutual"], lr=1e-3, lr_warmup=4)
+    summary = train(cfg_b, resume=True, resume_from=str(snap))
+    rows = _rows(tmp_path / "b" / "log.csv")
+    assert summary["step"] == 4 and [int(r["step"]) for r in rows] == [3, 4]
+    assert [float(r["lr"]) for r in rows] == pytest.approx([2.5e-4, 5e-4])
+    st = load_state(tmp_path / "b" / "state.pt")
+    assert st["lr_warm_from"] == 2
+    with pytest.raises(InputError, match="not a training snapshot"):
+        train(_cfg(tiny_cache, tmp_path / "c", steps=3), resume_from=str(init))

@@ -22,7 +22,9 @@ the subsampling of step s on rank r draws from ``default_rng([seed, s, r])``. Th
 is written atomically; ``--resume`` continues bit for bit (2+2 steps == 4 steps).
 
 Outputs in OUT: ``state.pt`` (resumable), ``best.safetensors`` (best validation, in the model's
-safetensors format), ``last.safetensors``, ``log.csv`` (one row per step), ``val.csv``.
+safetensors format), ``last.safetensors``, ``snapshot.safetensors`` (a compact resume point:
+weights and step without the Adam moments, for ``--resume-from``), ``log.csv`` (one row per
+step), ``val.csv``.
 """
 from __future__ import annotations
 
@@ -48,8 +50,8 @@ from vsmatch.data.cache import ConcatCache, PairCache
 from vsmatch.errors import InputError, VsmatchError
 from vsmatch.model.loss import LossConfig, MatchLoss
 
-__all__ = ["TrainConfig", "open_source", "DataStream", "collate", "train", "validate",
-           "save_weights", "load_state", "parameter_digest"]
+__all__ = ["TrainConfig", "Trainer", "open_source", "DataStream", "collate", "train", "validate",
+           "save_weights", "save_snapshot", "load_state", "parameter_digest"]
 
 VAL_INLIER_TH = 3e-5  # official AUC-path inlier mask on y_hat (config.thr)
 # What picks best.safetensors: the network's own E ("e_hat", the official criterion) or PoseLib
@@ -89,6 +91,7 @@ class TrainConfig:
     side_inputs: list[str] = field(default_factory=list)  # vsmatch.side names
     init: str | None = None  # weights to start from (side-input columns added as zeros)
     select: str = "e_hat"  # validation figure that picks best.safetensors (VAL_SELECT)
+    lr_warmup: int = 100  # steps of linear lr warm-up after a --resume-from snapshot
 
     def resolved_lr(self, world: int) -> float:
         return self.lr if self.lr is not None else 1e-3 * self.batch * world / 32
@@ -389,17 +392,14 @@ def _truncate_csv(path: Path, max_step: int) -> None:
     os.replace(tmp, path)
 
 
-def train(cfg: TrainConfig, resume: bool = False, console: Any = None) -> dict[str, Any]:
-    """Run (or resume) training; returns a summary dict (steps, best, timings).
+VAL_FIELDS = ["step", "source", "auc5", "auc10", "auc20", "kp_auc5", "kp_auc10", "kp_auc20",
+              "pairs", "median_err"]
+SNAPSHOT_FORMAT = "vsmatch.train-snapshot"
 
-    Under ``torchrun`` (WORLD_SIZE > 1) every process runs this; the process group uses NCCL on
-    CUDA and gloo on the CPU, the model is wrapped in DistributedDataParallel
-    (find_unused_parameters=True, as the official script) and only rank 0 writes files.
-    """
-    from vsmatch.model import VSFormer, VSFormerConfig, load, with_side_inputs
 
-    rank, world, local = _dist_info()
-    distributed = world > 1
+def _setup_device(cfg: TrainConfig, local: int, distributed: bool) -> str:
+    """The run's device (one CUDA device per local rank under torchrun), threads, allocator,
+    and the process group."""
     device = cfg.device
     if device.startswith("cuda"):
         if not torch.cuda.is_available():
@@ -415,215 +415,316 @@ def train(cfg: TrainConfig, resume: bool = False, console: Any = None) -> dict[s
         tune_malloc()  # the step's large temporaries are re-faulted from fresh mmaps otherwise
     if distributed and not dist.is_initialized():
         dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
-    is_main = rank == 0
-    out = Path(cfg.out)
-    if is_main:
-        out.mkdir(parents=True, exist_ok=True)
-    state_path = out / "state.pt"
+    return device
 
-    stream = DataStream(cfg.data, cfg.seed, cfg.image_root)
-    val_caches = [PairCache.open(v) for v in cfg.val]
-    for c in [*stream.data.caches]:
-        if len(c) == 0:
-            raise InputError(f"training source {c.path} is empty")
 
-    # Identical initial weights on every rank (DDP also broadcasts rank 0's at wrap time).
+def _build_network(cfg: TrainConfig, device: str) -> torch.nn.Module:
+    """VSFormer of the run's variant and side inputs: seeded random init (identical on every
+    rank), or ``cfg.init``'s weights (side-input columns they lack start at zero)."""
+    from vsmatch.model import VSFormer, VSFormerConfig, load, with_side_inputs
+
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
-    if cfg.select not in VAL_SELECT:
-        raise InputError(f"unknown --select {cfg.select!r} (choose from {', '.join(VAL_SELECT)})")
     vcfg = VSFormerConfig(variant=cfg.variant, side_inputs=tuple(cfg.side_inputs))
     net = VSFormer(vcfg).to(device)
     if cfg.init:
-        # Start from trained weights; added side-input columns are zero (same function).
         start = with_side_inputs(load(cfg.init), vcfg.side_inputs)
         if start.config != vcfg:
             raise InputError(f"--init {cfg.init}: its config {start.config} does not match the run's {vcfg}")
         net.load_state_dict(start.state_dict())
-    net.train()
-    lr = cfg.resolved_lr(world)
-    opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=0.0)
-    warmup = cfg.resolved_warmup()
-    loss_fn = MatchLoss(LossConfig(essential_warmup=warmup))
+    return net.train()
 
-    step = 0
-    best = {"auc5": -1.0, "step": -1}
-    wall_before = 0.0
-    if resume and state_path.exists():
-        st = load_state(state_path)
-        net.load_state_dict(st["model"])
-        opt.load_state_dict(st["optimizer"])
-        step = int(st["step"])
-        best = {"auc5": float(st["best_auc5"]), "step": int(st["best_step"])}
-        wall_before = float(st.get("wall_s", 0.0))
-        _set_rng_state(st["rng"])
-        if is_main:
-            _truncate_csv(out / "log.csv", step)
-            _truncate_csv(out / "val.csv", step)
-    elif resume and is_main and console is not None:
-        console.print(f"no state in {out}; starting from scratch")
-    if is_main and not resume:
-        for f in ("log.csv", "val.csv"):
-            (out / f).unlink(missing_ok=True)
 
-    model: torch.nn.Module = net
-    if distributed:
-        from torch.nn.parallel import DistributedDataParallel as DDP
+def save_snapshot(net: torch.nn.Module, path: str | Path, step: int, best: dict[str, float],
+                  wall_s: float, cfg: TrainConfig) -> Path:
+    """A compact resume point (the weights, step, best score; no optimiser moments, about a
+    third of ``state.pt``): what the repository keeps of a run between sessions.
+    ``--resume-from`` restarts from it with fresh Adam moments and ``cfg.lr_warmup`` steps of
+    linear learning-rate warm-up."""
+    return save_weights(net, path, {"format": SNAPSHOT_FORMAT, "step": str(step),
+                                    "best_auc5": f"{best['auc5']:.6f}", "best_step": str(best["step"]),
+                                    "wall_s": f"{wall_s:.1f}", "train_config": asdict(cfg)})
 
-        model = DDP(net, device_ids=[local] if device.startswith("cuda") else None,
-                    find_unused_parameters=True)
 
-    stop = {"flag": False}
+class Trainer:
+    """One training run in named steps: ``restore`` → (``train_step`` → ``log`` → ``validate``
+    → ``save``)* → ``summary``. Under ``torchrun`` (WORLD_SIZE > 1) every process runs it; the
+    process group uses NCCL on CUDA and gloo on the CPU, the model is wrapped in
+    DistributedDataParallel (find_unused_parameters=True, as the official script) and only
+    rank 0 writes files.
+    """
 
-    def _on_signal(signum, frame):  # noqa: ARG001 - finish the step, save, exit cleanly
-        stop["flag"] = True
+    def __init__(self, cfg: TrainConfig, console: Any = None) -> None:
+        if cfg.select not in VAL_SELECT:
+            raise InputError(f"unknown --select {cfg.select!r} (choose from {', '.join(VAL_SELECT)})")
+        self.cfg, self.console = cfg, console
+        # Import what validation needs now: a run lasts hours, and a module first imported
+        # mid-run would come from whatever the source tree holds by then.
+        import vsmatch.evaluate  # noqa: F401
+        import vsmatch.robust  # noqa: F401
+        import vsmatch.runtime.torch_backend  # noqa: F401
 
-    old_handlers = {}
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        try:
-            old_handlers[sig] = signal.signal(sig, _on_signal)
-        except ValueError:  # not the main thread (e.g. a test runner thread)
-            pass
+        self.rank, self.world, local = _dist_info()
+        self.distributed = self.world > 1
+        self.is_main = self.rank == 0
+        self.device = _setup_device(cfg, local, self.distributed)
+        self.out = Path(cfg.out)
+        if self.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+        self.stream = DataStream(cfg.data, cfg.seed, cfg.image_root)
+        self.val_caches = [PairCache.open(v) for v in cfg.val]
+        for c in self.stream.data.caches:
+            if len(c) == 0:
+                raise InputError(f"training source {c.path} is empty")
+        self.net = _build_network(cfg, self.device)
+        self.side_inputs = self.net.config.side_inputs
+        self.lr = cfg.resolved_lr(self.world)
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=self.lr, weight_decay=0.0)
+        self.warmup = cfg.resolved_warmup()
+        self.loss_fn = MatchLoss(LossConfig(essential_warmup=self.warmup))
+        self.step = 0
+        self.best = {"auc5": -1.0, "step": -1}
+        self.wall_before = 0.0
+        self.lr_warm_from: int | None = None  # set by a snapshot resume
+        self.skipped_total = 0
+        self.t_start = time.time()
+        self.model: torch.nn.Module = self.net
+        if self.distributed:
+            from torch.nn.parallel import DistributedDataParallel as DDP
 
-    def save_state() -> None:
-        if not is_main:
+            self.model = DDP(self.net, device_ids=[local] if self.device.startswith("cuda") else None,
+                             find_unused_parameters=True)
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def state_path(self) -> Path:
+        return self.out / "state.pt"
+
+    def restore(self, resume: bool, resume_from: str | None = None) -> None:
+        """Continue exactly from OUT/state.pt (``resume``), else from a compact snapshot
+        (``resume_from``: weights + step, fresh Adam, lr warm-up), else start afresh."""
+        if resume and self.state_path.exists():
+            st = load_state(self.state_path)
+            self.net.load_state_dict(st["model"])
+            self.opt.load_state_dict(st["optimizer"])
+            self.step = int(st["step"])
+            self.best = {"auc5": float(st["best_auc5"]), "step": int(st["best_step"])}
+            self.wall_before = float(st.get("wall_s", 0.0))
+            warm = st.get("lr_warm_from")
+            self.lr_warm_from = None if warm is None or int(warm) < 0 else int(warm)
+            _set_rng_state(st["rng"])
+        elif resume_from:
+            from vsmatch.model.vsformer import read_safetensors
+
+            tensors, meta = read_safetensors(Path(resume_from))
+            if meta.get("format") != SNAPSHOT_FORMAT:
+                raise InputError(f"--resume-from {resume_from}: not a training snapshot (vsmatch train writes OUT/snapshot.safetensors)")
+            self.net.load_state_dict({k: v.to(self.device) for k, v in tensors.items()})
+            self.step = int(meta["step"])
+            self.best = {"auc5": float(meta["best_auc5"]), "step": int(meta["best_step"])}
+            self.wall_before = float(meta.get("wall_s", 0.0))
+            self.lr_warm_from = self.step
+        elif resume:
+            self._say(f"no state in {self.out}; starting from scratch")
+        if self.is_main:
+            if resume or resume_from:
+                _truncate_csv(self.out / "log.csv", self.step)
+                _truncate_csv(self.out / "val.csv", self.step)
+            else:
+                for f in ("log.csv", "val.csv"):
+                    (self.out / f).unlink(missing_ok=True)
+
+    def wall_s(self) -> float:
+        return self.wall_before + time.time() - self.t_start
+
+    def save(self) -> None:
+        """state.pt (exact resume), last.safetensors and snapshot.safetensors (rank 0)."""
+        if not self.is_main:
             return
         _atomic_torch_save({
-            "step": step,
-            "model": net.state_dict(),
-            "optimizer": opt.state_dict(),
-            "best_auc5": float(best["auc5"]),
-            "best_step": int(best["step"]),
-            "wall_s": wall_before + (time.time() - t_start),
+            "step": self.step,
+            "model": self.net.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "best_auc5": float(self.best["auc5"]),
+            "best_step": int(self.best["step"]),
+            "wall_s": self.wall_s(),
+            "lr_warm_from": -1 if self.lr_warm_from is None else self.lr_warm_from,
             "rng": _rng_state(),
-            "config": json.dumps(asdict(cfg)),
-        }, state_path)
-        save_weights(net, out / "last.safetensors", {"step": str(step), "train_config": asdict(cfg)})
+            "config": json.dumps(asdict(self.cfg)),
+        }, self.state_path)
+        save_weights(self.net, self.out / "last.safetensors", {"step": str(self.step), "train_config": asdict(self.cfg)})
+        save_snapshot(self.net, self.out / "snapshot.safetensors", self.step, self.best, self.wall_s(), self.cfg)
 
-    def run_validation() -> None:
-        nonlocal best
-        if not val_caches:
+    # ------------------------------------------------------------------ one step
+
+    def current_lr(self) -> float:
+        """The base lr, ramped linearly over ``lr_warmup`` steps after a snapshot resume
+        (the Adam moments start again from zero there)."""
+        if self.lr_warm_from is None or self.cfg.lr_warmup <= 0:
+            return self.lr
+        return self.lr * min(1.0, (self.step - self.lr_warm_from + 1) / self.cfg.lr_warmup)
+
+    def train_step(self) -> tuple[dict[str, float], int, int]:
+        """One optimiser step on the deterministic batch of ``self.step``.
+        Returns (loss terms, skipped 0/1, N)."""
+        cfg = self.cfg
+        idx = self.stream.batch_indices(self.step, cfg.batch, self.rank, self.world)
+        items = [self.stream.data[i] for i in idx]
+        b = collate(items, cfg.num_points, np.random.default_rng([cfg.seed, self.step, self.rank]),
+                    self.side_inputs)
+        b = {k: v.to(self.device) for k, v in b.items()}
+        res = self.model(b["x"], b["img0"], b["img1"])
+        loss, terms = self.loss_fn(res, b["y"], b["virt"], self.step)
+        ok = torch.tensor([1.0 if math.isfinite(terms["total"]) else 0.0], device=self.device)
+        if self.distributed:
+            dist.all_reduce(ok, op=dist.ReduceOp.MIN)
+        skipped = 1
+        self.opt.zero_grad(set_to_none=True)
+        if ok.item() > 0:
+            loss.backward()
+            # A degenerate eigen-solve can give non-finite gradients; skip such a step on
+            # every rank (gradients are already all-reduced, so all ranks agree).
+            if all(torch.isfinite(p.grad).all() for p in self.net.parameters() if p.grad is not None):
+                lr = self.current_lr()
+                for g in self.opt.param_groups:
+                    g["lr"] = lr
+                self.opt.step()
+                skipped = 0
+        self.skipped_total += skipped
+        self.step += 1
+        return terms, skipped, int(b["x"].shape[2])
+
+    def log(self, terms: dict[str, float], skipped: int, n_points: int, ms: float, progress=None) -> None:
+        if not self.is_main:
             return
-        if is_main:
-            res = validate(net, val_caches, cfg.val_pairs, device)
-            key = "auc5" if cfg.select == "e_hat" else "kp_auc5"
-            mean = res["mean"][key]
+        row = {"step": self.step, "epoch": f"{self.stream.epoch_of(self.step, self.cfg.batch, self.world):.4f}",
+               "wall_s": f"{self.wall_s():.1f}", "ms_step": f"{ms:.0f}",
+               "lr": self.opt.param_groups[0]["lr"], "n_points": n_points, "skipped": skipped,
+               **{k: f"{v:.6g}" for k, v in terms.items()}}
+        _append_csv(self.out / "log.csv", LOG_FIELDS, row)
+        info = f"loss {terms['total']:.3f} cls {terms['cls']:.3f} ess {terms['ess']:.4f}" \
+               f"{'' if terms['ess_on'] else ' (off)'} {ms:.0f} ms/step"
+        if progress is not None:
+            progress[0].update(progress[1], completed=self.step, info=info)
+        elif self.step % self.cfg.log_every == 0 or self.step == 1:
+            self._say(f"step {self.step}/{self.cfg.steps} {info}")
+
+    def validate(self) -> None:
+        """Score the held-out caches; keep best.safetensors by the ``select`` figure."""
+        if not self.val_caches:
+            return
+        if self.is_main:
+            res = validate(self.net, self.val_caches, self.cfg.val_pairs, self.device)
+            mean = res["mean"]["auc5" if self.cfg.select == "e_hat" else "kp_auc5"]
             for name, r in res.items():
-                _append_csv(out / "val.csv", ["step", "source", "auc5", "auc10", "auc20", "kp_auc5",
-                                              "kp_auc10", "kp_auc20", "pairs", "median_err"],
-                            {"step": step, "source": name, **r})
+                _append_csv(self.out / "val.csv", VAL_FIELDS, {"step": self.step, "source": name, **r})
             msg = " ".join(f"{k}={v['auc5']:.3f}/{v['kp_auc5']:.3f}" for k, v in res.items())
-            improved = mean > best["auc5"]
+            improved = mean > self.best["auc5"]
             if improved:
-                best = {"auc5": mean, "step": step}
-                save_weights(net, out / "best.safetensors", {
-                    "step": str(step), "val_auc5_mean": f"{mean:.4f}",
+                self.best = {"auc5": mean, "step": self.step}
+                save_weights(self.net, self.out / "best.safetensors", {
+                    "step": str(self.step), "val_auc5_mean": f"{mean:.4f}", "select": self.cfg.select,
                     "val": {k: {kk: round(vv, 4) for kk, vv in v.items()} for k, v in res.items()},
-                    "train_config": asdict(cfg)})
-            _say(f"[val] step {step}: AUC@5 network E / kept+PoseLib {msg}" + ("  (best)" if improved else ""))
-        if distributed:
+                    "train_config": asdict(self.cfg)})
+            self._say(f"[val] step {self.step}: AUC@5 network E / kept+PoseLib {msg}" + ("  (best)" if improved else ""))
+        if self.distributed:
             dist.barrier()
 
-    def _say(msg: str) -> None:
-        if not is_main:
+    # ------------------------------------------------------------------ the loop
+
+    def _say(self, msg: str) -> None:
+        if not self.is_main:
             return
-        if console is not None:
-            console.print(msg)
+        if self.console is not None:
+            self.console.print(msg)
         else:
             print(msg, flush=True)
 
-    t_start = time.time()
-    deadline = t_start + 60 * cfg.max_minutes if cfg.max_minutes else None
-    progress = None
-    task = None
-    if is_main and console is not None and console.is_terminal:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    def _halt(self, stop: dict[str, bool], deadline: float | None) -> tuple[bool, bool]:
+        """(halt now, because of the time limit), agreed by every rank."""
+        timeout = deadline is not None and time.time() > deadline
+        if not self.distributed:
+            return stop["flag"] or timeout, timeout
+        flag = torch.tensor([1.0 if (stop["flag"] or timeout) else 0.0], device=self.device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return flag.item() > 0, timeout
 
-        progress = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
-                            TimeRemainingColumn(), TextColumn("{task.fields[info]}"), console=console)
-        progress.start()
-        task = progress.add_task("train", total=cfg.steps, completed=step, info="")
-    _say(f"training {cfg.variant} VSFormer: {len(stream)} pairs/epoch, batch {cfg.batch} x {world}, "
-         f"lr {lr:.3g}, essential loss from step {warmup}, steps {step} -> {cfg.steps}")
-    skipped_total = 0
-    try:
-        while step < cfg.steps:
-            t0 = time.time()
-            idx = stream.batch_indices(step, cfg.batch, rank, world)
-            items = [stream.data[i] for i in idx]
-            b = collate(items, cfg.num_points, np.random.default_rng([cfg.seed, step, rank]),
-                        vcfg.side_inputs)
-            b = {k: v.to(device) for k, v in b.items()}
-            res = model(b["x"], b["img0"], b["img1"])
-            loss, terms = loss_fn(res, b["y"], b["virt"], step)
-            ok = torch.tensor([1.0 if math.isfinite(terms["total"]) else 0.0], device=device)
-            if distributed:
-                dist.all_reduce(ok, op=dist.ReduceOp.MIN)
-            skipped = 0
-            opt.zero_grad(set_to_none=True)
-            if ok.item() > 0:
-                loss.backward()
-                # A degenerate eigen-solve can give non-finite gradients; skip such a step on
-                # every rank (gradients are already all-reduced, so all ranks agree).
-                finite = all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
-                if finite:
-                    opt.step()
-                else:
-                    skipped = 1
-            else:
-                skipped = 1
-            skipped_total += skipped
-            step += 1
-            ms = 1000 * (time.time() - t0)
-            if is_main:
-                row = {"step": step, "epoch": f"{stream.epoch_of(step, cfg.batch, world):.4f}",
-                       "wall_s": f"{wall_before + time.time() - t_start:.1f}", "ms_step": f"{ms:.0f}",
-                       "lr": lr, "n_points": b["x"].shape[2], "skipped": skipped,
-                       **{k: f"{v:.6g}" for k, v in terms.items()}}
-                _append_csv(out / "log.csv", LOG_FIELDS, row)
-                info = f"loss {terms['total']:.3f} cls {terms['cls']:.3f} ess {terms['ess']:.4f}" \
-                       f"{'' if terms['ess_on'] else ' (off)'} {ms:.0f} ms/step"
-                if progress is not None:
-                    progress.update(task, completed=step, info=info)
-                elif step % cfg.log_every == 0 or step == 1:
-                    _say(f"step {step}/{cfg.steps} {info}")
-            if step % cfg.val_every == 0 or step == cfg.steps:
-                run_validation()
-            timeout = deadline is not None and time.time() > deadline
-            if distributed:
-                flag = torch.tensor([1.0 if (stop["flag"] or timeout) else 0.0], device=device)
-                dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-                halt = flag.item() > 0
-            else:
-                halt = stop["flag"] or timeout
-            if step % cfg.save_every == 0 or step == cfg.steps or halt:
-                save_state()
-            if halt:
-                _say(f"stopping at step {step} ({'time limit' if timeout else 'signal'}); state saved")
-                break
-    finally:
-        if progress is not None:
-            progress.stop()
-        for sig, h in old_handlers.items():
-            signal.signal(sig, h)
-    summary: dict[str, Any] = {
-        "step": step, "best_auc5": best["auc5"], "best_step": best["step"],
-        "wall_s": wall_before + time.time() - t_start, "skipped": skipped_total,
-        "lr": lr, "essential_warmup": warmup, "world_size": world}
-    if distributed:
-        # Proof that DDP kept the replicas identical: every rank hashes its parameters.
-        digests: list[Any] = [None] * world
-        dist.all_gather_object(digests, parameter_digest(net))
-        summary["rank_digests"] = digests
-        summary["ranks_in_sync"] = len(set(digests)) == 1
-        if is_main:
-            (out / "ddp_ranks.json").write_text(json.dumps(
-                {"step": step, "world_size": world, "digests": digests,
-                 "in_sync": summary["ranks_in_sync"]}, indent=1))
-            _say(f"DDP: {world} ranks, parameters {'identical' if summary['ranks_in_sync'] else 'DIFFER'}")
-        dist.barrier()
-    return summary
+    def run(self) -> dict[str, Any]:
+        """Train to ``cfg.steps`` (or a signal / ``max_minutes``: state saved either way)."""
+        cfg = self.cfg
+        stop = {"flag": False}
+
+        def _on_signal(signum, frame):  # noqa: ARG001 - finish the step, save, exit cleanly
+            stop["flag"] = True
+
+        old_handlers = {}
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                old_handlers[sig] = signal.signal(sig, _on_signal)
+            except ValueError:  # not the main thread (e.g. a test runner thread)
+                pass
+        self.t_start = time.time()
+        deadline = self.t_start + 60 * cfg.max_minutes if cfg.max_minutes else None
+        progress = None
+        if self.is_main and self.console is not None and self.console.is_terminal:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
+                           TimeRemainingColumn(), TextColumn("{task.fields[info]}"), console=self.console)
+            bar.start()
+            progress = (bar, bar.add_task("train", total=cfg.steps, completed=self.step, info=""))
+        self._say(f"training {cfg.variant} VSFormer{' with side inputs ' + ','.join(self.side_inputs) if self.side_inputs else ''}: "
+                  f"{len(self.stream)} pairs/epoch, batch {cfg.batch} x {self.world}, lr {self.lr:.3g}, "
+                  f"essential loss from step {self.warmup}, steps {self.step} -> {cfg.steps}")
+        try:
+            while self.step < cfg.steps:
+                t0 = time.time()
+                terms, skipped, n = self.train_step()
+                self.log(terms, skipped, n, 1000 * (time.time() - t0), progress)
+                if self.step % cfg.val_every == 0 or self.step == cfg.steps:
+                    self.validate()
+                halt, timeout = self._halt(stop, deadline)
+                if self.step % cfg.save_every == 0 or self.step == cfg.steps or halt:
+                    self.save()
+                if halt:
+                    self._say(f"stopping at step {self.step} ({'time limit' if timeout else 'signal'}); state saved")
+                    break
+        finally:
+            if progress is not None:
+                progress[0].stop()
+            for sig, h in old_handlers.items():
+                signal.signal(sig, h)
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "step": self.step, "best_auc5": self.best["auc5"], "best_step": self.best["step"],
+            "wall_s": self.wall_s(), "skipped": self.skipped_total,
+            "lr": self.lr, "essential_warmup": self.warmup, "world_size": self.world}
+        if self.distributed:
+            # Proof that DDP kept the replicas identical: every rank hashes its parameters.
+            digests: list[Any] = [None] * self.world
+            dist.all_gather_object(digests, parameter_digest(self.net))
+            out["rank_digests"] = digests
+            out["ranks_in_sync"] = len(set(digests)) == 1
+            if self.is_main:
+                (self.out / "ddp_ranks.json").write_text(json.dumps(
+                    {"step": self.step, "world_size": self.world, "digests": digests,
+                     "in_sync": out["ranks_in_sync"]}, indent=1))
+                self._say(f"DDP: {self.world} ranks, parameters {'identical' if out['ranks_in_sync'] else 'DIFFER'}")
+            dist.barrier()
+        return out
+
+
+def train(cfg: TrainConfig, resume: bool = False, console: Any = None,
+          resume_from: str | None = None) -> dict[str, Any]:
+    """Run (or resume) training; returns a summary dict (steps, best, timings).
+    See :class:`Trainer`; ``resume_from`` is a compact snapshot (:func:`save_snapshot`)."""
+    trainer = Trainer(cfg, console)
+    trainer.restore(resume, resume_from)
+    return trainer.run()
 
 
 def parameter_digest(net: torch.nn.Module) -> str:

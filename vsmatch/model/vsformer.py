@@ -317,7 +317,7 @@ def load(path: str | Path = "default", device: str | torch.device = "cpu") -> VS
 
     path: "default" (``vsmatch/weights/vsformer_default.safetensors``), a vsmatch
     ``.safetensors`` file (variant and config from its metadata), or an official ``.pth``
-    checkpoint (converted in memory by :mod:`weights_tools`, ``torch.load(weights_only=True)``).
+    checkpoint (converted in memory by :mod:`vsmatch.model.official`, ``torch.load(weights_only=True)``).
     Raises WeightsError with a one-line message for a missing or unusable file.
     """
     if str(path) == "default":
@@ -332,7 +332,7 @@ def load(path: str | Path = "default", device: str | torch.device = "cpu") -> VS
         if not p.is_file():
             raise WeightsError(f"weights file not found: {p}")
     if p.suffix in (".pth", ".pt", ".tar", ".ckpt"):
-        from weights_tools.convert import load_official
+        from .official import load_official
 
         net = load_official(p)
     else:

@@ -2,7 +2,7 @@
 # Every folder of ../shared/data with the classic and the network methods on the same SIFT-2000
 # NN matches, then the held-out subsets (the validation side of vsmatch/data/split.py, the same
 # filters as eval_val.sh) summarised from the same per-pair records. Repository root:
-#   sh vsmatch/weights/train_state/eval_full.sh [WEIGHTS] [OUTDIR] [WORKERS]
+#   sh training/eval_full.sh [WEIGHTS] [OUTDIR] [WORKERS]
 # A folder whose OUTDIR/NAME.json exists is not run again (delete it to redo it).
 # fox_pseudo_gt is training data only (no held-out part): the network methods alone run there,
 # on every 2nd pair to fit the session (its classic rows, all 396 pairs, are in the README).
