@@ -14,6 +14,16 @@ Two failure modes of the standard pools are handled here, in one place: an initi
 raises would make ``multiprocessing.Pool`` respawn workers forever (and ``ProcessPoolExecutor``
 print a traceback); here its exception is kept and raised in the caller with the first result.
 A worker that dies (killed, out of memory) raises ``VsmatchError`` instead of hanging.
+
+``DaskPool(DaskTarget(...), initializer, initargs)`` is the same interface on a Dask
+distributed cluster (``pip install 'vsmatch[dask]'``; docs/distributed.md): chunks of items
+become Dask tasks; the initializer runs once per worker thread (a model it loads through a
+per-process cache, such as ``pipeline.default_pruner``, is loaded once per worker process) and
+its state is kept for every later task of the same pool; each task runs on one thread (OpenCV
+and torch set to 1: a worker with ``--nthreads T`` runs T tasks at once). A task whose worker
+dies is rerun by the scheduler; one that killed ``distributed.scheduler.allowed-failures``
+workers is handed to ``on_lost``; a scheduler that goes away raises ``ClusterError``.
+``open_pool`` picks one of the two, so callers do not know which runs them.
 """
 from __future__ import annotations
 
@@ -21,18 +31,37 @@ import contextlib
 import os
 import pickle
 import sys
+import threading
+import time
+import uuid
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from functools import partial
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TypeVar
 
-from vsmatch.errors import VsmatchError, as_known, one_line
+from vsmatch.errors import InputError, VsmatchError, as_known, one_line
 
 T = TypeVar("T")
 R = TypeVar("R")
 
 _INIT_ERROR: BaseException | None = None
+# What the pool's initializer returned in this process (``worker_state``).
+_STATE: Any = None
+
+
+def worker_state() -> Any:
+    """The value the pool's initializer returned for the calling worker (None without one).
+
+    Tasks reach their worker's loaded model, caches... through it; with ``workers == 1`` it is
+    the calling process's, for the duration of the ``with`` block; on Dask, the calling
+    worker thread's.
+    """
+    if getattr(_DASK_LOCAL, "active", False):
+        return _DASK_LOCAL.state
+    return _STATE
 
 
 def threads_per_worker(workers: int) -> int:
@@ -82,12 +111,12 @@ def _portable(exc: BaseException) -> BaseException:
 
 
 def _worker_init(threads: int, initializer: Callable[..., Any] | None, initargs: tuple) -> None:
-    global _INIT_ERROR
+    global _INIT_ERROR, _STATE
     _set_threads(threads)
     if initializer is None:
         return
     try:
-        initializer(*initargs)
+        _STATE = initializer(*initargs)
     except Exception as exc:  # noqa: BLE001 - reported to the caller with the first result
         _INIT_ERROR = _portable(exc)
 
@@ -99,7 +128,10 @@ def _run_chunk(fn: Callable[[Any], Any], chunk: list) -> tuple[bool, Any]:
 
 
 class WorkerPool:
-    """``with WorkerPool(n, init, args) as pool: for r in pool.imap_unordered(fn, items): ...``"""
+    """``with WorkerPool(n, init, args) as pool: for r in pool.imap_unordered(fn, items): ...``
+
+    ``init(*args)`` runs once per worker; its return value is that worker's ``worker_state()``.
+    """
 
     def __init__(self, workers: int, initializer: Callable[..., Any] | None = None,
                  initargs: tuple = ()) -> None:
@@ -110,9 +142,10 @@ class WorkerPool:
         self._executor: ProcessPoolExecutor | None = None
 
     def __enter__(self) -> "WorkerPool":
+        global _STATE
         if self.workers == 1:
             if self.initializer is not None:
-                self.initializer(*self.initargs)
+                _STATE = self.initializer(*self.initargs)
         else:
             import multiprocessing as mp
 
@@ -123,15 +156,23 @@ class WorkerPool:
         return self
 
     def __exit__(self, *exc: object) -> None:
+        global _STATE
+        if self.workers == 1:
+            _STATE = None  # in-process: drop the state (its caches, its model reference) now
         if self._executor is not None:
             # On an error or Ctrl-C, pending chunks are dropped rather than waited for.
             self._executor.shutdown(wait=True, cancel_futures=True)
             self._executor = None
 
-    def imap_unordered(self, fn: Callable[[T], R], items: Iterable[T],
-                       chunksize: int = 1) -> Iterator[R]:
+    @property
+    def description(self) -> str:
+        return "local"
+
+    def imap_unordered(self, fn: Callable[[T], R], items: Iterable[T], chunksize: int = 1,
+                       on_lost: Callable[[T, str], R] | None = None) -> Iterator[R]:
         """``fn(item)`` for every item, in completion order. ``fn`` must be picklable
-        (a module-level function) when ``workers > 1``."""
+        (a module-level function) when ``workers > 1``. ``on_lost`` is for the Dask pool's
+        interface: here a dead worker stops the run (its siblings' work is lost with the pool)."""
         if self._executor is None:
             if self.workers > 1:
                 raise VsmatchError("WorkerPool used outside its 'with' block")
@@ -167,3 +208,190 @@ class WorkerPool:
                 "a worker process died (killed, or out of memory?); rerun to resume, "
                 "perhaps with fewer --workers"
             ) from None
+
+
+# ============================================================================ Dask
+
+
+class ClusterError(VsmatchError):
+    """The Dask cluster failed during a run (its scheduler went away); exit code 1."""
+
+
+@dataclass(frozen=True)
+class DaskTarget:
+    """Which Dask scheduler to use: an address (``tcp://host:8786``) or a scheduler file."""
+
+    address: str | None = None
+    scheduler_file: str | None = None
+
+    @classmethod
+    def from_options(cls, address: str | None,
+                     scheduler_file: str | os.PathLike | None) -> "DaskTarget | None":
+        """The target of ``--dask`` / ``--dask-scheduler-file``, or None for neither."""
+        if address and scheduler_file:
+            raise InputError("give either --dask ADDRESS or --dask-scheduler-file FILE, not both")
+        if scheduler_file:
+            if not Path(scheduler_file).is_file():
+                raise InputError(f"Dask scheduler file not found: {scheduler_file}")
+            return cls(scheduler_file=os.path.abspath(scheduler_file))
+        return cls(address=str(address)) if address else None
+
+    def __str__(self) -> str:
+        return self.address or f"the scheduler of {self.scheduler_file}"
+
+
+# Per worker thread of a Dask worker process: the pool token its state was made for, the
+# state, and whether a pool task is running (worker_state()).
+_DASK_LOCAL = threading.local()
+# One initializer at a time per process: a model the first thread loads is then found in the
+# process's cache by the others instead of being loaded by each.
+_DASK_INIT_LOCK = threading.Lock()
+
+
+def _dask_chunk(token: str, initializer: Callable[..., Any] | None, initargs: tuple,
+                fn: Callable[[Any], Any], chunk: list) -> tuple[bool, Any]:
+    """One Dask task: ``fn`` over a chunk on this thread's state (made on first use)."""
+    local = _DASK_LOCAL
+    if getattr(local, "token", None) != token:
+        with _DASK_INIT_LOCK:
+            local.token = local.state = None  # an earlier pool's state is dropped
+            _set_threads(1)
+            try:
+                state = initializer(*initargs) if initializer is not None else None
+            except Exception as exc:  # noqa: BLE001 - raised in the driver
+                return False, _portable(exc)
+            _set_threads(1)  # again: the initializer may have imported torch
+            local.token, local.state = token, state
+    local.active = True
+    try:
+        return True, [fn(item) for item in chunk]
+    finally:
+        local.active = False
+
+
+class DaskPool:
+    """``WorkerPool``'s interface on a Dask distributed cluster (see the module docstring).
+
+    ``workers`` is the cluster's task slots (threads of all workers) when the pool opened.
+    """
+
+    #: Reruns of a task that raised (an OSError of a busy shared filesystem, say); a task whose
+    #: worker died is rerun by the scheduler itself (distributed.scheduler.allowed-failures).
+    RETRIES = 2
+
+    def __init__(self, target: DaskTarget, initializer: Callable[..., Any] | None = None,
+                 initargs: tuple = ()) -> None:
+        self.target = target
+        self.initializer, self.initargs = initializer, tuple(initargs)
+        self.client = None
+        self.workers = 1
+        self.address = str(target)
+        self._token = uuid.uuid4().hex  # this pool's state on the workers
+        self._slots_at = 0.0
+
+    def __enter__(self) -> "DaskPool":
+        try:
+            from distributed import Client
+        except ImportError:
+            raise InputError("--dask needs Dask: pip install 'vsmatch[dask]'") from None
+        try:
+            self.client = Client(self.target.address, scheduler_file=self.target.scheduler_file,
+                                 set_as_default=False)
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise InputError(f"cannot reach the Dask scheduler at {self.target}: "
+                             f"{one_line(exc)}") from None
+        self.address = self.client.scheduler.address
+        self.workers = self._slots() or 1
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.client is not None:
+            with contextlib.suppress(Exception):  # a scheduler that is gone cannot be told
+                self.client.close(timeout=10)
+            self.client = None
+
+    @property
+    def description(self) -> str:
+        return f"dask {self.address}"
+
+    def _slots(self) -> int:
+        """Task slots (threads) of the cluster now; asked at most every 5 s (workers come and
+        go: an adaptive cluster, a killed worker)."""
+        now = time.monotonic()
+        if now - self._slots_at > 5.0:
+            self._nslots = sum(self.client.nthreads().values())
+            self._slots_at = now
+        return self._nslots
+
+    def _lost_scheduler(self) -> ClusterError:
+        return ClusterError(f"lost the Dask scheduler at {self.address}; the output folder is "
+                            "resumable: rerun when the scheduler is back")
+
+    def imap_unordered(self, fn: Callable[[T], R], items: Iterable[T], chunksize: int = 1,
+                       on_lost: Callable[[T, str], R] | None = None) -> Iterator[R]:
+        """``fn(item)`` for every item, in completion order, as Dask tasks of ``chunksize``
+        items. A chunk whose task killed too many workers gives ``on_lost(item, reason)`` for
+        each of its items (without ``on_lost``: ClusterError)."""
+        from distributed import KilledWorker, as_completed
+
+        if self.client is None:
+            raise VsmatchError("DaskPool used outside its 'with' block")
+        items = list(items)
+        chunksize = max(1, int(chunksize))
+        chunks = iter([items[i:i + chunksize] for i in range(0, len(items), chunksize)])
+        name = getattr(fn, "__name__", "task")
+        in_flight: dict[Any, list] = {}
+        done_iter = as_completed()
+
+        def submit_more() -> None:
+            # Two chunks per task slot in flight, as the local pool: the scheduler always has
+            # the next one ready, and the driver's memory stays flat for long runs.
+            limit = max(4, 2 * self._slots())
+            while len(in_flight) < limit:
+                chunk = next(chunks, None)
+                if chunk is None:
+                    return
+                fut = self.client.submit(_dask_chunk, self._token, self.initializer,
+                                         self.initargs, fn, chunk, pure=False,
+                                         retries=self.RETRIES,
+                                         key=f"vsmatch-{name}-{uuid.uuid4().hex}")
+                in_flight[fut] = chunk
+                done_iter.add(fut)
+
+        try:
+            submit_more()
+            for fut in done_iter:
+                chunk = in_flight.pop(fut)
+                if fut.status == "finished":
+                    ok, value = fut.result()
+                    if not ok:
+                        raise value
+                    yield from value
+                elif fut.status == "error":
+                    exc = fut.exception()
+                    if not isinstance(exc, KilledWorker):
+                        fut.result()  # the task's own exception, as the local pool raises it
+                    reason = (f"lost: every Dask worker that ran it died (a crash or out of "
+                              f"memory?); rerun to retry ({one_line(exc)})")
+                    if on_lost is None:
+                        raise ClusterError(reason)
+                    yield from (on_lost(item, reason) for item in chunk)
+                else:  # cancelled: the client lost its scheduler and gave up on its futures
+                    raise self._lost_scheduler()
+                submit_more()
+        except (OSError, TimeoutError) as exc:
+            if self.client is not None and self.client.status != "running":
+                raise self._lost_scheduler() from None
+            raise exc
+        finally:
+            if in_flight and self.client is not None and self.client.status == "running":
+                with contextlib.suppress(Exception):
+                    self.client.cancel(list(in_flight))
+
+
+def open_pool(workers: int, initializer: Callable[..., Any] | None = None, initargs: tuple = (),
+              dask: DaskTarget | None = None) -> "WorkerPool | DaskPool":
+    """The local ``WorkerPool`` of ``workers`` processes, or a ``DaskPool`` on ``dask``."""
+    if dask is not None:
+        return DaskPool(dask, initializer, initargs)
+    return WorkerPool(workers, initializer, initargs)

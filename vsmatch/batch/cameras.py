@@ -1,0 +1,77 @@
+"""Step 2 of a batch run, intrinsics: the one place where each pair's two cameras are resolved.
+
+A run's cameras come from one source: ``--K`` (one camera for every image), ``--cameras`` (a
+per-image table), or the K0/K1 of a pairs file. ``resolve_intrinsics`` picks the source once
+for the run; ``Intrinsics.cameras(pair)`` gives the two cameras of a pair (in the worker, right
+before the pair is estimated). A new source of intrinsics (EXIF, a COLMAP database) is a new
+branch of ``resolve_intrinsics`` and of ``Intrinsics.cameras``; nothing else needs to change.
+"""
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from vsmatch.batch.pairing import BatchPair
+from vsmatch.camera import Camera, CameraTable, load_camera, load_camera_table
+from vsmatch.errors import InputError, VsmatchError, one_line
+
+
+@dataclass
+class Intrinsics:
+    """Where each image's camera comes from: one ``shared`` camera, a per-image ``table``, or
+    the K of the pairs file (both None). ``source`` describes it for run.json."""
+
+    shared: Camera | None = None
+    table: CameraTable | None = None
+    source: dict[str, Any] = field(default_factory=dict)
+
+    def cameras(self, pair: BatchPair) -> tuple[Camera, Camera]:
+        """(camera of image 0, camera of image 1); raises IntrinsicsError/InputError."""
+        if self.shared is not None:
+            return self.shared, self.shared
+        if self.table is not None:
+            return self.table.get(pair.name0), self.table.get(pair.name1)
+        if pair.K0 is None or pair.K1 is None:
+            raise InputError(f"pair {pair.name0} {pair.name1} has no intrinsics")
+        return Camera(pair.K0), Camera(pair.K1)
+
+
+def resolve_intrinsics(k_file: str | Path | None, cameras: str | Path | None,
+                       pairs: Sequence[BatchPair]) -> Intrinsics:
+    """``--K`` (one camera for all), ``--cameras`` (per image), else the pairs file's K."""
+    if k_file is not None and cameras is not None:
+        raise InputError("give either --K (one camera for every image) or --cameras, not both")
+    if k_file is not None:
+        p = Path(k_file)
+        return Intrinsics(shared=load_camera(p), source={"K": str(p)})
+    if cameras is not None:
+        p = Path(cameras)
+        table = load_camera_table(p)
+        return Intrinsics(shared=table.default if not table.by_name else None,
+                          table=table if table.by_name else None,
+                          source={"cameras": str(p)})
+    missing = [p for p in pairs if p.K0 is None or p.K1 is None]
+    if missing:
+        raise InputError(
+            f"no intrinsics for pair {missing[0].name0} {missing[0].name1}: give --K (one "
+            "camera for every image), --cameras (per image), or a pairs file with K0 and K1"
+        )
+    return Intrinsics(source={"pairs_file": True})
+
+
+def camera_signature(intrinsics: Intrinsics, pair: BatchPair) -> str:
+    """The cameras a pair is computed with (K and distortion of both), as a string.
+
+    Stored in every result and compared on resume, so a pair is redone exactly when its
+    intrinsics changed (a pair whose camera could not be found is retried once it can be).
+    """
+    try:
+        cams = intrinsics.cameras(pair)
+    except VsmatchError as exc:
+        return f"unresolved: {one_line(exc)}"
+    sig = [[float(v) for v in c.K.ravel()] + ([] if c.dist is None else [float(v) for v in c.dist])
+           for c in cams]
+    return json.dumps(sig)

@@ -1,0 +1,288 @@
+"""The batch run: its steps in order, on the local process pool or a Dask cluster.
+
+``run_batch`` reads as the steps of a run: pairing, intrinsics, the output folder (lock,
+run.json, temporary files of a killed run), what an earlier run already finished, the feature
+stage, the pair stage, the summary. The two stages run the same task function
+(``stages.run_task``) on whichever executor ``parallel.open_pool`` gives: the local
+``WorkerPool`` or a Dask cluster (``--dask``); this module does not know which.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from vsmatch.batch.cameras import Intrinsics, camera_signature, resolve_intrinsics
+from vsmatch.batch.pairing import BatchPair, build_pairs
+from vsmatch.batch.results import (
+    Layout,
+    PairKey,
+    file_stamp,
+    json_bytes,
+    make_record,
+    read_existing,
+    write_atomic,
+    write_failure,
+)
+from vsmatch.batch.settings import BatchSettings, checked_settings
+from vsmatch.batch.stages import WorkerConfig, init_worker, run_task
+from vsmatch.batch.summary import BatchReport, write_summary
+from vsmatch.errors import InputError
+
+RUN_VERSION = 1
+
+
+# ---------------------------------------------------------------------------- the output folder
+
+
+class _Lock:
+    """An exclusive lock on OUT for the run (released by the OS when the process dies)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.fh = path, None
+
+    def __enter__(self) -> "_Lock":
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: no lock, concurrent runs are the user's business
+            return self
+        self.fh = open(self.path, "a+")
+        try:
+            fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self.fh.close()
+            self.fh = None
+            raise InputError(f"another vsmatch batch is writing to {self.path.parent}") from None
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.fh is not None:
+            self.fh.close()  # closing releases the flock
+
+
+def make_layout(out: str | Path, cache_dir: str | Path | None) -> Layout:
+    """OUT's layout, with OUT/pairs and the feature folder created."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out exists and is not a folder: {out}")
+    layout = Layout(out, Path(cache_dir) if cache_dir is not None else None)
+    try:
+        layout.pairs.mkdir(parents=True, exist_ok=True)
+        layout.features.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create {out}: {exc.strerror or exc}") from None
+    return layout
+
+
+def _remove_stale_temps(layout: Layout) -> int:
+    """Temporary files a killed run left (safe: OUT is locked; a shared --cache-dir is not
+    touched, other processes may be writing there)."""
+    folders = [layout.out, layout.pairs] + ([layout.features] if layout.owns_features else [])
+    n = 0
+    for d in folders:
+        if d.is_dir():
+            for f in d.glob(".*.tmp"):
+                f.unlink(missing_ok=True)
+                n += 1
+    return n
+
+
+def _check_run_file(layout: Layout, fingerprint: dict[str, Any], intrinsics: dict[str, Any]) -> None:
+    """Refuse to mix results of different settings in one OUT; write run.json on first use.
+
+    Intrinsics are not compared here: every result carries its cameras, so only the pairs
+    whose cameras changed are redone.
+    """
+    doc = {"version": RUN_VERSION, "settings": fingerprint, "intrinsics": intrinsics}
+    if layout.run.is_file():
+        try:
+            old = json.loads(layout.run.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise InputError(f"cannot read {layout.run}: {exc}") from None
+        diffs = [k for k in sorted(set(fingerprint) | set(old.get("settings", {})))
+                 if old.get("settings", {}).get(k) != fingerprint.get(k)]
+        if diffs:
+            was = ", ".join(f"{k}={old.get('settings', {}).get(k)!r}" for k in diffs)
+            raise InputError(
+                f"{layout.out} holds results made with other settings (earlier run: {was}); "
+                "use another --out or delete it"
+            )
+        return
+    write_atomic(layout.run, json_bytes(doc))
+
+
+# ---------------------------------------------------------------------------- what is left to do
+
+
+@dataclass
+class RunPlan:
+    """The pairs of a run split into finished (their records) and pending.
+
+    ``records[i]`` is pair i's record or None while it is pending; ``keys`` the key each
+    pending pair's result will carry (results.PairKey); ``images`` the images the pending
+    pairs need, each once.
+    """
+
+    records: list[dict[str, Any] | None]
+    pending: list[BatchPair]
+    keys: dict[int, PairKey]
+    resumed: int
+    images: list[str]
+
+
+def plan_run(layout: Layout, pairs: list[BatchPair], base: Path, intr: Intrinsics) -> RunPlan:
+    """Resume: every pair whose result (or failure record) from an earlier run still holds
+    for the images and cameras as they are now is done; the others are pending."""
+    records: list[dict[str, Any] | None] = [None] * len(pairs)
+    keys = {p.index: (file_stamp(base / p.name0), file_stamp(base / p.name1),
+                      camera_signature(intr, p)) for p in pairs}
+    pending = []
+    for p in pairs:
+        records[p.index] = read_existing(layout, p, keys[p.index])
+        if records[p.index] is None:
+            pending.append(p)
+    images = list(dict.fromkeys(n for p in pending for n in (p.name0, p.name1)))
+    return RunPlan(records, pending, keys, len(pairs) - len(pending), images)
+
+
+# ---------------------------------------------------------------------------- the two stages
+
+
+def _chunk(items: int, workers: int) -> int:
+    # Consecutive items share images (each worker's memory cache); small enough that the bar
+    # moves and the workers finish together.
+    return max(1, min(8, items // (workers * 4)))
+
+
+def _lost_image(item: tuple[str, Any], reason: str) -> tuple[str, Any]:
+    # An image whose task was lost with its worker is not marked bad: the pair stage
+    # describes it again through the cache.
+    return "image", (item[1], None)
+
+
+def _lost_pair(item: tuple[str, Any], reason: str) -> tuple[str, Any]:
+    # Recorded as failed in the summary but without a file: a rerun tries the pair again.
+    return "pair", make_record(item[1], "failed", reason)
+
+
+def feature_stage(pool, plan: RunPlan, bar) -> dict[str, tuple[str, str]]:
+    """Describe every image the pending pairs need, once -> {bad image: (reason, error type)}."""
+    failed: dict[str, tuple[str, str]] = {}
+    t_img = bar.add_task("features", total=len(plan.images))
+    for _, (name, failure) in pool.imap_unordered(
+            run_task, [("image", n) for n in plan.images],
+            chunksize=_chunk(len(plan.images), pool.workers), on_lost=_lost_image):
+        if failure is not None:
+            failed[name] = failure
+        bar.advance(t_img)
+    return failed
+
+
+def pair_stage(pool, plan: RunPlan, failed_images: dict[str, tuple[str, str]],
+               layout: Layout, bar) -> None:
+    """Estimate every pending pair (its record into ``plan.records``); a pair with an image
+    the feature stage found unusable fails with that image's reason without estimating."""
+    t_pair = bar.add_task("pairs", total=len(plan.records), completed=plan.resumed)
+    todo = []
+    for p in plan.pending:
+        bad = next((n for n in (p.name0, p.name1) if n in failed_images), None)
+        if bad is None:
+            todo.append(p)
+            continue
+        plan.records[p.index] = write_failure(layout, p, *failed_images[bad], plan.keys[p.index])
+        bar.advance(t_pair)
+    nfail = sum(r is not None and r["status"] != "ok" for r in plan.records)
+    if nfail:
+        bar.update(t_pair, description=f"pairs ({nfail} failed)")
+    for _, rec in pool.imap_unordered(run_task, [("pair", p) for p in todo],
+                                      chunksize=_chunk(len(todo), pool.workers),
+                                      on_lost=_lost_pair):
+        plan.records[rec["pair"]] = rec
+        if rec["status"] != "ok":
+            nfail += 1
+            bar.update(t_pair, description=f"pairs ({nfail} failed)")
+        bar.advance(t_pair)
+
+
+def _progress(console, enabled: bool):
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn,
+                               TextColumn, TimeElapsedColumn, TimeRemainingColumn)
+    from rich.text import Text
+
+    class _Rate(ProgressColumn):
+        """Items per second over the recent window (rich's own speed estimate)."""
+
+        def render(self, task) -> Text:
+            speed = task.finished_speed or task.speed
+            return Text("-- /s" if speed is None else f"{speed:.2f}/s", style="progress.data.speed")
+
+    return Progress(TextColumn("[bold]{task.description}[/]"), BarColumn(), MofNCompleteColumn(),
+                    _Rate(), TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
+                    console=console, disable=not enabled, transient=False)
+
+
+# ---------------------------------------------------------------------------- the run
+
+
+def run_batch(
+    source: str | Path,
+    out: str | Path,
+    *,
+    pairs_file: str | Path | None = None,
+    root: str | Path | None = None,
+    pairing: str = "sequential:1",
+    k_file: str | Path | None = None,
+    cameras: str | Path | None = None,
+    settings: BatchSettings | None = None,
+    workers: int = 1,
+    cache_dir: str | Path | None = None,
+    progress: bool = False,
+    console=None,
+    dask: str | None = None,
+    dask_scheduler_file: str | Path | None = None,
+) -> BatchReport:
+    """Everything ``vsmatch batch`` does but printing: pairs, features, estimates, summary.
+
+    ``dask`` (a scheduler address) or ``dask_scheduler_file``: run the two stages as tasks of
+    that Dask cluster instead of ``workers`` local processes (docs/distributed.md).
+    """
+    from vsmatch.parallel import DaskTarget, open_pool
+
+    settings = checked_settings(settings)
+    if workers < 1:
+        raise InputError(f"--workers must be >= 1, got {workers}")
+    target = DaskTarget.from_options(dask, dask_scheduler_file)
+    if target is not None and workers != 1:
+        raise InputError("--workers is for the local pool; with --dask the cluster's workers "
+                         "run the pairs")
+    pairs, base, desc = build_pairs(source, pairs_file, root, pairing)
+    intr = resolve_intrinsics(k_file, cameras, pairs)
+    layout = make_layout(out, cache_dir)
+
+    t_start = time.perf_counter()
+    with _Lock(layout.lock):
+        _check_run_file(layout, settings.fingerprint(), intr.source)
+        _remove_stale_temps(layout)
+        plan = plan_run(layout, pairs, base, intr)
+        cfg = WorkerConfig(os.path.abspath(base), os.path.abspath(layout.out),
+                           os.path.abspath(layout.features), settings, intr)
+        workers = max(1, min(workers, len(plan.pending)))
+        failed_images: dict[str, tuple[str, str]] = {}
+        bar = _progress(console, progress)
+        with bar, open_pool(workers if plan.pending else 1, init_worker if plan.pending else None,
+                            (cfg,), dask=target if plan.pending else None) as pool:
+            if plan.pending:
+                failed_images = feature_stage(pool, plan, bar)
+                pair_stage(pool, plan, failed_images, layout, bar)
+            workers = pool.workers
+            executor = pool.description
+        # The finished records, in pair order: what a whole-run export would start from.
+        report = BatchReport([r for r in plan.records if r is not None],
+                             {n: r for n, (r, _) in failed_images.items()}, layout.out,
+                             time.perf_counter() - t_start,
+                             computed=len(plan.pending), resumed=plan.resumed)
+        write_summary(report, layout, settings, desc, intr.source, workers, executor)
+    return report

@@ -1,0 +1,103 @@
+"""Step 6 of a batch run, the summary: what the run did, as files and as a table.
+
+``BatchReport`` holds the finished records (one per pair, in pair order): the place to hang
+anything that uses a whole run's results (an export, a reconstruction).
+"""
+from __future__ import annotations
+
+import csv
+import io
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from vsmatch.batch.results import Layout, json_bytes, write_atomic
+from vsmatch.batch.settings import BatchSettings
+
+SUMMARY_VERSION = 1
+CSV_COLUMNS = ("pair", "image0", "image1", "status", "num_matches", "num_inliers", "time_s",
+               "reason", "result")
+
+
+@dataclass
+class BatchReport:
+    """What a run did: one record per pair (in pair order), failed images, counts, files."""
+
+    records: list[dict[str, Any]]
+    failed_images: dict[str, str]
+    out: Path
+    elapsed: float
+    computed: int
+    resumed: int
+
+    @property
+    def num_failed(self) -> int:
+        return sum(r["status"] != "ok" for r in self.records)
+
+    @property
+    def num_ok(self) -> int:
+        return sum(r["status"] == "ok" for r in self.records)
+
+    @property
+    def rate(self) -> float | None:
+        """Pairs computed (not resumed) per second of this run."""
+        return self.computed / self.elapsed if self.computed and self.elapsed > 0 else None
+
+
+def write_summary(report: BatchReport, layout: Layout, settings: BatchSettings,
+                  source: dict[str, Any], intrinsics: dict[str, Any], workers: int,
+                  executor: str = "local") -> None:
+    """summary.csv (one row per pair) and summary.json (the same plus the run), atomically.
+
+    ``workers``: processes of the local pool, or task slots (threads) of the Dask cluster when
+    the run started; ``executor``: ``local`` or ``dask <scheduler address>``.
+    """
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(CSV_COLUMNS)
+    for r in report.records:
+        w.writerow(["" if r[c] is None else (f"{r[c]:.4f}" if c == "time_s" else r[c])
+                    for c in CSV_COLUMNS])
+    write_atomic(layout.csv, buf.getvalue().encode())
+    doc = {
+        "version": SUMMARY_VERSION,
+        "source": source,
+        "intrinsics": intrinsics,
+        "settings": asdict(settings),
+        "workers": workers,
+        "executor": executor,
+        "num_pairs": len(report.records),
+        "num_ok": report.num_ok,
+        "num_failed": report.num_failed,
+        "computed": report.computed,
+        "resumed": report.resumed,
+        "elapsed_s": report.elapsed,
+        "pairs_per_s": report.rate,
+        "failed_images": report.failed_images,
+        "pairs": report.records,
+    }
+    write_atomic(layout.json, json_bytes(doc))
+
+
+def render_summary(report: BatchReport, max_rows: int = 20):
+    """One count line, then a rich table of the failed pairs (at most ``max_rows``)."""
+    from rich import box
+    from rich.console import Group
+    from rich.table import Table
+    from rich.text import Text
+
+    rate = f", {report.rate:.2f} pairs/s" if report.rate else ""
+    line = Text(f"{len(report.records)} pairs: {report.num_ok} ok, {report.num_failed} failed "
+                f"({report.computed} computed, {report.resumed} from an earlier run{rate})")
+    failed = [r for r in report.records if r["status"] != "ok"]
+    if not failed:
+        return line
+    table = Table(box=box.SIMPLE_HEAD)
+    table.add_column("image0")
+    table.add_column("image1")
+    table.add_column("reason", overflow="fold")
+    for r in failed[:max_rows]:
+        table.add_row(r["image0"], r["image1"], r["reason"] or "")
+    if len(failed) > max_rows:
+        table.add_row("…", "…", f"{len(failed) - max_rows} more in summary.csv")
+    return Group(line, table)
