@@ -425,12 +425,15 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
 @click.option("--cache-dir", type=click.Path(path_type=Path), default=None,
               help="Feature cache folder (default: OUT/features); may be shared between runs.")
 @max_size_option
+@click.option("--colmap", "colmap_db", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the results as a COLMAP database (cameras, keypoints, matches, "
+                   "two-view geometries) for COLMAP's own mapper.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no table.")
 def batch_cmd(source: Path, out_dir: Path, pairs_file: Path | None, root: Path | None,
               k_file: Path | None, cameras: Path | None, pairing: str, method: str | None,
               threshold: float, prob: float, max_iters: int, weights: str, backend: str,
               onnx_file: Path | None, device: str, workers: int, cache_dir: Path | None,
-              max_size: int, quiet: bool) -> None:
+              max_size: int, quiet: bool, colmap_db: Path | None = None) -> None:
     """Relative poses of many pairs: a folder of images (paired by --pairing) or a pairs file.
 
     Resumable (a rerun skips finished pairs); a failed pair is recorded with its reason and the
@@ -451,6 +454,13 @@ def batch_cmd(source: Path, out_dir: Path, pairs_file: Path | None, root: Path |
         out = Console()
         out.print(render_summary(report))
         out.print(f"results in {out_dir / 'pairs'}, summary in {out_dir / 'summary.csv'}")
+    if colmap_db is not None:
+        from vsmatch.colmap import export_database
+
+        db, _ = export_database(out_dir, colmap_db)
+        if not quiet:
+            Console().print(f"COLMAP database {db.path}: {db.num_images} images, {db.num_cameras} "
+                            f"camera(s), {db.num_pairs} pairs ({db.num_verified} with 15+ inliers)")
     if report.num_failed:
         raise PartialFailure(f"{report.num_failed} of {len(report.records)} pairs failed; "
                              f"reasons in {out_dir / 'summary.csv'}")
@@ -514,6 +524,54 @@ def weights_cmd(ctx: click.Context, args: tuple[str, ...]) -> None:
 
     ctx.exit(weights_main(list(args)))
 
+
+
+@main.command("reconstruct")
+@click.argument("images", type=click.Path(path_type=Path))
+@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path),
+              help="Output folder: batch/, database.db, sparse/N/, summary.json; rerun to resume.")
+@click.option("--K", "k_file", type=click.Path(path_type=Path), default=None,
+              help="One intrinsics file for every image (any format `pair --K` reads).")
+@click.option("--cameras", type=click.Path(path_type=Path), default=None,
+              help="Per-image intrinsics (as `batch --cameras`), or a COLMAP sparse model folder.")
+@click.option("--pairing", default=None,
+              help="exhaustive or sequential:W (default: exhaustive up to 40 images, else "
+                   "sequential:10).")
+@click.option("--method", default=None, help="Estimator (default: the pipeline's DEFAULT_METHOD).")
+@click.option("--threshold", default=1.0, show_default=True, type=float,
+              help="Inlier threshold in pixels.")
+@network_options
+@click.option("--mapper", type=click.Choice(["incremental", "global"]), default="incremental",
+              show_default=True, help="pycolmap's incremental mapper, or its global one (GLOMAP).")
+@click.option("--workers", default=1, show_default=True, type=int,
+              help="Processes running pairs in parallel; also the mapper's threads.")
+@max_size_option
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar and no table.")
+def reconstruct_cmd(images: Path, out_dir: Path, k_file: Path | None, cameras: Path | None,
+                    pairing: str | None, method: str | None, threshold: float, weights: str,
+                    backend: str, onnx_file: Path | None, device: str, mapper: str, workers: int,
+                    max_size: int, quiet: bool) -> None:
+    """A COLMAP sparse model of a folder of photos, with vsmatch's pairs as its matches.
+
+    Runs `vsmatch batch` into OUT/batch (resumable), writes OUT/database.db (COLMAP's
+    format), runs pycolmap's mapper into OUT/sparse/N/ and writes OUT/summary.json.
+    """
+    from rich.console import Console
+
+    from vsmatch.batch import BatchSettings
+    from vsmatch.colmap import reconstruct, render_report
+
+    settings = BatchSettings(method=method or "", weights=weights, backend=backend, device=device,
+                             onnx=str(onnx_file) if onnx_file else None, threshold=threshold,
+                             max_size=max_size)
+    rep = reconstruct(images, out_dir, k_file=k_file, cameras=cameras, pairing=pairing,
+                      settings=settings, workers=workers, mapper=mapper, progress=not quiet,
+                      console=Console(stderr=True))
+    if not quiet:
+        out = Console()
+        out.print(render_report(rep))
+        out.print(f"model in {out_dir / 'sparse' / '0'}, database {out_dir / 'database.db'}, "
+                  f"summary {out_dir / 'summary.json'}")
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,0 +1,303 @@
+"""vsmatch as a COLMAP front end: reconstruct end to end on real castle-P19 images, the
+database contents, batch --colmap, reading models back, bad input, a killed run resuming.
+
+The default run builds one small model (5 castle-P19 images and one broken file, method
+ratio+magsac, the run killed once during its pairs and resumed); the full 19-image check with
+the default method is ``slow``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from conftest import REPO_ROOT, run_cli
+from vsmatch import colmap
+from vsmatch.camera import Camera, load_camera_table
+from vsmatch.errors import EstimationError, IntrinsicsError
+
+CASTLE = "strecha/castle-P19/images"
+CASTLE_K = "1379.74 1382.08 760.095 503.155\n"
+FAST = "ratio+magsac"
+
+
+def castle_gt(shared: Path) -> dict:
+    return colmap.poses_from_pairs(shared / "strecha" / "pairs_gt.txt", "castle-P19/images/")
+
+
+def link_images(shared: Path, dest: Path, names: list[str]) -> Path:
+    dest.mkdir(parents=True, exist_ok=True)
+    for n in names:
+        (dest / n).symlink_to(shared / CASTLE / n)
+    return dest
+
+
+def start_cli(*args: object) -> subprocess.Popen:
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return subprocess.Popen([sys.executable, "-m", "vsmatch.cli", *map(str, args)],
+                            cwd=str(REPO_ROOT), env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+@pytest.fixture(scope="module")
+def small_model(shared_data, tmp_path_factory):
+    """5 castle images + one file that is no image; the first run is SIGKILLed as soon as
+    its first pair result exists, the second resumes and finishes."""
+    root = tmp_path_factory.mktemp("colmap")
+    images = link_images(shared_data, root / "images", [f"{i:04d}.jpg" for i in range(5)])
+    (images / "broken.jpg").write_bytes(b"this is not a JPEG")
+    k_file = root / "K.txt"
+    k_file.write_text(CASTLE_K)
+    out = root / "rec"
+    args = ("reconstruct", images, "--out", out, "--K", k_file, "--method", FAST, "-q")
+    proc = start_cli(*args)
+    killed = False
+    try:
+        t_end = time.monotonic() + 300
+        while time.monotonic() < t_end and proc.poll() is None:
+            if any((out / "batch" / "pairs").glob("*_matches.npz")):
+                os.killpg(proc.pid, signal.SIGKILL)
+                killed = True
+                break
+            time.sleep(0.005)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+    after_kill = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    rerun = run_cli(*args)
+    return {"root": root, "images": images, "out": out, "K": k_file, "killed": killed,
+            "after_kill": after_kill, "rerun": rerun}
+
+
+def test_reconstruct_registers_all_and_matches_ground_truth(small_model, shared_data):
+    r = small_model["rerun"]
+    assert r.returncode == 0, r.stderr
+    out = small_model["out"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["num_images"] == 6 and summary["num_registered"] == 5
+    assert list(summary["left_out"]) == ["broken.jpg"]
+    assert "broken.jpg" in summary["left_out"] and summary["left_out"]["broken.jpg"]
+    m = summary["models"][0]
+    assert m["num_registered"] == 5 and m["num_points3D"] > 200
+    assert m["mean_track_length"] > 2 and 0 < m["mean_reprojection_error_px"] < 1.0
+    assert set(summary["timings_s"]) == {"batch", "database", "mapping", "total"}
+    assert summary["database"]["calibrated"] is True and summary["database"]["num_cameras"] == 1
+    # COLMAP's binary model, readable by pycolmap, with the known intrinsics kept.
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert rec.num_reg_images() == 5
+    est = colmap.read_model(out / "sparse" / "0")
+    np.testing.assert_allclose(est["0000.jpg"].camera.K[:2, 2], [760.095, 503.155], atol=1e-9)
+    errs = colmap.relative_pose_errors(est, castle_gt(shared_data))
+    assert len(errs) == 10
+    rot = [e["rot_err_deg"] for e in errs]
+    assert np.median(rot) < 0.2 and max(rot) < 0.5, rot
+    assert np.median([e["dir_err_deg"] for e in errs]) < 1.0
+
+
+def test_killed_run_left_nothing_half_written_and_resumed(small_model):
+    assert small_model["killed"], "the first run ended before it could be killed"
+    # Killed during the pairs: no database and no model yet (each appears only when complete).
+    assert "database.db" not in small_model["after_kill"] and "sparse" not in small_model["after_kill"]
+    summary = json.loads((small_model["out"] / "summary.json").read_text())
+    assert summary["pairs"]["resumed"] >= 1
+    assert summary["pairs"]["total"] == 15 and summary["pairs"]["ok"] == 10
+    leftovers = [p.name for p in small_model["out"].iterdir() if p.name.startswith(".")]
+    assert leftovers == []
+
+
+def test_database_holds_vsmatch_keypoints_matches_and_geometries(small_model):
+    out = small_model["out"]
+    export = colmap.read_batch_output(out / "batch")
+    assert sorted(export.images) == [f"{i:04d}.jpg" for i in range(5)]
+    db = pycolmap.Database.open(str(out / "database.db"))
+    try:
+        assert db.num_images() == 5 and db.num_cameras() == 1 and db.num_frames() == 5
+        cam = db.read_all_cameras()[0]
+        assert cam.model.name == "PINHOLE" and cam.has_prior_focal_length
+        np.testing.assert_allclose(cam.params, [1379.74, 1382.08, 760.595, 503.655])
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        for name, im in export.images.items():
+            kp = db.read_keypoints(ids[name])[:, :2]
+            np.testing.assert_allclose(kp, im.keypoints + 0.5, atol=1e-4)  # COLMAP's +0.5
+        for p in export.pairs:
+            a, b = ids[p.name0], ids[p.name1]
+            raw = db.read_matches(a, b)
+            tvg = db.read_two_view_geometry(a, b)
+            if a > b:  # COLMAP stores a pair in image-id order
+                raw, p_nn = raw[:, ::-1], p.nn_matches
+            else:
+                p_nn = p.nn_matches
+            np.testing.assert_array_equal(raw.astype(np.int64), p_nn)
+            inl = tvg.inlier_matches.astype(np.int64)
+            np.testing.assert_array_equal(inl if a < b else inl[:, ::-1], p_nn[p.inliers])
+            assert tvg.config == pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+            R = tvg.cam2_from_cam1.rotation.matrix()
+            np.testing.assert_allclose(R, p.R if a < b else p.R.T, atol=1e-9)
+    finally:
+        db.close()
+
+
+def test_keypoints_are_per_image_across_pairs(small_model):
+    """batch describes each image once: an image's keypoints are identical in all its pairs."""
+    seen: dict[str, np.ndarray] = {}
+    for f in sorted((small_model["out"] / "batch" / "pairs").glob("*_matches.npz")):
+        with np.load(f) as z:
+            for s in "01":
+                name, kp = str(z["image" + s]), z["keypoints" + s]
+                if name in seen:
+                    np.testing.assert_array_equal(seen[name], kp)
+                seen[name] = kp
+    assert len(seen) == 5
+
+
+def test_batch_colmap_option_exports_the_same_database(small_model, tmp_path):
+    db_path = tmp_path / "export" / "db.db"
+    r = run_cli("batch", small_model["images"], "--out", small_model["out"] / "batch",
+                "--K", small_model["K"], "--pairing", "exhaustive", "--method", FAST,
+                "--colmap", db_path)
+    assert r.returncode == 4, r.stderr  # the broken image's pairs failed
+    assert "COLMAP database" in r.stdout and db_path.is_file()
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        assert db.num_images() == 5 and db.num_verified_image_pairs() == 10
+    finally:
+        db.close()
+    assert [p.name for p in db_path.parent.iterdir()] == ["db.db"]
+
+
+def test_uncalibrated_export_writes_F(small_model, tmp_path):
+    export = colmap.read_batch_output(small_model["out"] / "batch")
+    stats = colmap.write_database(export, tmp_path / "u.db", calibrated=False)
+    assert not stats.calibrated
+    db = pycolmap.Database.open(str(tmp_path / "u.db"))
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        assert not db.read_all_cameras()[0].has_prior_focal_length
+        p = export.pairs[0]
+        a, b = ids[p.name0], ids[p.name1]
+        tvg = db.read_two_view_geometry(a, b)
+        assert tvg.config == pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+        F = tvg.F if a < b else tvg.F.T
+        x0 = export.images[p.name0].keypoints[p.nn_matches[p.inliers, 0]] + 0.5
+        x1 = export.images[p.name1].keypoints[p.nn_matches[p.inliers, 1]] + 0.5
+        h0 = np.c_[x0, np.ones(len(x0))]
+        h1 = np.c_[x1, np.ones(len(x1))]
+        l1 = h0 @ F.T  # epipolar lines in image 1
+        d = np.abs(np.sum(h1 * l1, axis=1)) / np.linalg.norm(l1[:, :2], axis=1)
+        assert np.median(d) < 1.0  # pixels: F is E in COLMAP's pixel coordinates
+    finally:
+        db.close()
+
+
+def test_mapper_that_registers_nothing_returns_no_model(small_model, tmp_path):
+    """Pairs with fewer inliers than COLMAP's correspondence graph needs: no model, no folder."""
+    export = colmap.read_batch_output(small_model["out"] / "batch")
+    p = export.pairs[0]
+    few = p.inliers.copy()
+    few[np.flatnonzero(few)[10:]] = False
+    export.pairs = [colmap.ExportPair(p.name0, p.name1, p.nn_matches, few, p.E, p.R, p.t)]
+    export.images = {n: export.images[n] for n in (p.name0, p.name1)}
+    stats = colmap.write_database(export, tmp_path / "few.db")
+    assert stats.num_verified == 0
+    models = colmap.run_mapper(stats.path, small_model["images"], tmp_path / "sparse")
+    assert models == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["few.db", "sparse"]
+    assert list((tmp_path / "sparse").iterdir()) == []
+
+
+def test_model_as_cameras(small_model, tmp_path, shared_data):
+    """A sparse model's intrinsics as --cameras: camera_table_from_model, and reconstruct
+    given the model folder (3 images)."""
+    model = small_model["out"] / "sparse" / "0"
+    table = load_camera_table(colmap.camera_table_from_model(model, tmp_path / "cams"))
+    np.testing.assert_allclose(table.get("0003.jpg").K,
+                               [[1379.74, 0, 760.095], [0, 1382.08, 503.155], [0, 0, 1]], atol=1e-9)
+    images = link_images(shared_data, tmp_path / "three", ["0000.jpg", "0001.jpg", "0002.jpg"])
+    r = run_cli("reconstruct", images, "--out", tmp_path / "rec", "--cameras", model,
+                "--method", FAST, "--mapper", "global")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((tmp_path / "rec" / "summary.json").read_text())
+    assert summary["num_registered"] == 3 and summary["mapper"] == "global"
+    assert "3 of 3 images registered" in r.stdout
+
+
+def test_colmap_camera_models():
+    K = np.array([[500.0, 0, 320], [0, 510, 240], [0, 0, 1]])
+    c = colmap.colmap_camera(Camera(K), 640, 480)
+    assert c.model.name == "PINHOLE"
+    np.testing.assert_allclose(c.params, [500, 510, 320.5, 240.5])
+    c = colmap.colmap_camera(Camera(K, np.array([0.1, -0.05, 0.001, 0.002])), 640, 480)
+    assert c.model.name == "OPENCV"
+    np.testing.assert_allclose(c.params[4:], [0.1, -0.05, 0.001, 0.002])
+    c = colmap.colmap_camera(Camera(K, np.array([0.1, -0.05, 0.001, 0.002, 0.01])), 640, 480)
+    assert c.model.name == "FULL_OPENCV" and len(c.params) == 12
+    with pytest.raises(IntrinsicsError):
+        colmap.colmap_camera(Camera(K, np.r_[np.zeros(8), 0.1, 0, 0, 0]), 640, 480)
+
+
+def test_ground_truth_poses_chained_from_pairs_agree_with_cameras_txt(shared_data):
+    dino = shared_data / "middlebury_dino"
+    chained = colmap.poses_from_pairs(dino / "pairs_gt.txt")
+    direct = colmap.read_poses(dino / "cameras.txt")
+    errs = colmap.relative_pose_errors(chained, direct)
+    assert len(errs) == 48 * 47 // 2
+    assert max(e["rot_err_deg"] for e in errs) < 0.01 and max(e["dir_err_deg"] for e in errs) < 0.1
+
+
+@pytest.mark.parametrize("case", ["one_image", "no_intrinsics", "no_pairs", "not_a_model"])
+def test_bad_input_is_one_line(case, tmp_path, shared_data):
+    images = tmp_path / "images"
+    k = tmp_path / "K.txt"
+    k.write_text(CASTLE_K)
+    args = ["--K", k, "--method", FAST]
+    want_rc = 2
+    if case == "one_image":
+        link_images(shared_data, images, ["0000.jpg"])
+    elif case == "no_intrinsics":
+        link_images(shared_data, images, ["0000.jpg", "0001.jpg"])
+        args = ["--method", FAST]
+    elif case == "no_pairs":
+        images.mkdir()
+        for n in ("a.jpg", "b.png"):
+            (images / n).write_bytes(b"not an image")
+        want_rc = 3
+    else:
+        link_images(shared_data, images, ["0000.jpg", "0001.jpg"])
+        args = ["--cameras", tmp_path, "--method", FAST]
+    r = run_cli("reconstruct", images, "--out", tmp_path / "out", *args, "-q")
+    assert r.returncode == want_rc, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+    assert "Traceback" not in r.stderr
+    out = tmp_path / "out"
+    assert not (out / "database.db").exists() and not (out / "sparse").exists()
+
+
+def test_write_database_refuses_nothing_to_export(tmp_path):
+    with pytest.raises(EstimationError):
+        colmap.write_database(colmap.BatchExport({}, [], {"x.jpg": "broken"}, None), tmp_path / "d.db")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_castle_p19_default_method_registers_all_under_0_2_deg(shared_data, tmp_path):
+    """Done means of issue 13: all 19 castle-P19 images registered, median relative-rotation
+    error against the ground truth under 0.2 degrees (default method, about 4 minutes)."""
+    k = tmp_path / "K.txt"
+    k.write_text(CASTLE_K)
+    r = run_cli("reconstruct", shared_data / CASTLE, "--out", tmp_path / "rec", "--K", k, timeout=1800)
+    assert r.returncode == 0, r.stderr
+    est = colmap.read_model(tmp_path / "rec" / "sparse" / "0")
+    assert len(est) == 19
+    rot = [e["rot_err_deg"] for e in colmap.relative_pose_errors(est, castle_gt(shared_data))]
+    assert len(rot) == 171 and np.median(rot) < 0.2
