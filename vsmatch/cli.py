@@ -422,6 +422,12 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
 @network_options
 @click.option("--workers", default=1, show_default=True, type=int,
               help="Processes running pairs in parallel (each loads the model once).")
+@click.option("--dask", "dask_address", default=None, metavar="ADDRESS",
+              help="Run the images and pairs as tasks of this Dask scheduler (tcp://host:8786) "
+                   "instead of local processes; workers must see SOURCE and OUT at the same "
+                   "paths (docs/distributed.md).")
+@click.option("--dask-scheduler-file", type=click.Path(path_type=Path), default=None,
+              help="Like --dask, with the scheduler's address read from its scheduler file.")
 @click.option("--cache-dir", type=click.Path(path_type=Path), default=None,
               help="Feature cache folder (default: OUT/features); may be shared between runs.")
 @max_size_option
@@ -430,6 +436,7 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
                    "two-view geometries) for COLMAP's own mapper.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no table.")
 def batch_cmd(source: Path, out_dir: Path, pairs_file: Path | None, root: Path | None,
+              dask_address: str | None, dask_scheduler_file: Path | None,
               k_file: Path | None, cameras: Path | None, pairing: str, method: str | None,
               threshold: float, prob: float, max_iters: int, weights: str, backend: str,
               onnx_file: Path | None, device: str, workers: int, cache_dir: Path | None,
@@ -449,7 +456,8 @@ def batch_cmd(source: Path, out_dir: Path, pairs_file: Path | None, root: Path |
                              prob=prob, max_iters=max_iters, max_size=max_size)
     report = run_batch(source, out_dir, pairs_file=pairs_file, root=root, pairing=pairing,
                        k_file=k_file, cameras=cameras, settings=settings, workers=workers,
-                       cache_dir=cache_dir, progress=not quiet, console=Console(stderr=True))
+                       cache_dir=cache_dir, progress=not quiet, console=Console(stderr=True),
+                       dask=dask_address, dask_scheduler_file=dask_scheduler_file)
     if not quiet:
         out = Console()
         out.print(render_summary(report))

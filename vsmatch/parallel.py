@@ -269,6 +269,21 @@ def _dask_chunk(token: str, initializer: Callable[..., Any] | None, initargs: tu
         local.active = False
 
 
+def _quiet_loggers(names: Iterable[str]) -> contextlib.ExitStack:
+    """Raise these loggers' (and their existing children's) levels to CRITICAL until the
+    returned stack is closed."""
+    import logging
+
+    stack = contextlib.ExitStack()
+    prefixes = tuple(names)
+    known = [n for n in logging.root.manager.loggerDict if n.split(".")[0] in prefixes]
+    for name in dict.fromkeys([*prefixes, *known]):  # children too: dask sets their levels
+        logger = logging.getLogger(name)
+        stack.callback(logger.setLevel, logger.level)
+        logger.setLevel(logging.CRITICAL)
+    return stack
+
+
 class DaskPool:
     """``WorkerPool``'s interface on a Dask distributed cluster (see the module docstring).
 
@@ -294,10 +309,14 @@ class DaskPool:
             from distributed import Client
         except ImportError:
             raise InputError("--dask needs Dask: pip install 'vsmatch[dask]'") from None
+        # distributed logs a lost connection as tracebacks on stderr; the run reports it in
+        # one line (ClusterError) instead, so its loggers are quiet while the pool is open.
+        self._quiet = _quiet_loggers(("distributed", "tornado", "asyncio"))
         try:
             self.client = Client(self.target.address, scheduler_file=self.target.scheduler_file,
                                  set_as_default=False)
         except (OSError, TimeoutError, ValueError) as exc:
+            self._quiet.close()
             raise InputError(f"cannot reach the Dask scheduler at {self.target}: "
                              f"{one_line(exc)}") from None
         self.address = self.client.scheduler.address
@@ -309,6 +328,7 @@ class DaskPool:
             with contextlib.suppress(Exception):  # a scheduler that is gone cannot be told
                 self.client.close(timeout=10)
             self.client = None
+            self._quiet.close()
 
     @property
     def description(self) -> str:
@@ -341,7 +361,7 @@ class DaskPool:
         chunks = iter([items[i:i + chunksize] for i in range(0, len(items), chunksize)])
         name = getattr(fn, "__name__", "task")
         in_flight: dict[Any, list] = {}
-        done_iter = as_completed()
+        done_iter = as_completed(loop=self.client.loop)
 
         def submit_more() -> None:
             # Two chunks per task slot in flight, as the local pool: the scheduler always has
