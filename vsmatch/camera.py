@@ -13,7 +13,27 @@ Supported files (``load_cameras``):
   camera serves both images; with two cameras the first line is image 0, the second
   image 1; with more, select one camera per image with ``cameras.txt#CAMERA_ID``.
 
-``#`` starts a comment everywhere. Pixel coordinates follow OpenCV.
+* a 3×4 projection matrix ``P = K [R | t]`` (three lines of four numbers, or one line of twelve
+  whose second number is 0, where the ``fx fy cx cy`` reading would have ``fy = 0``): K is its
+  RQ decomposition (``cv2.decomposeProjectionMatrix``), the pose is ignored;
+* a KITTI ``calib.txt`` (``P0: …`` lines of twelve numbers; ``Tr:`` and other non-``P`` keys
+  are ignored), or several lines of twelve numbers without names (then called P0, P1, … in file
+  order): ``P0`` (the first projection) by default, another with ``calib.txt#P2``;
+* OpenCV ``FileStorage`` YAML (``%YAML:1.0``, ``!!opencv-matrix``), XML and JSON, as written by
+  ``cv2.FileStorage`` and calibration tools, and plain JSON / YAML mappings: the camera matrix
+  under ``camera_matrix``, ``cameraMatrix``, ``K`` or ``M1``/``M2`` (OpenCV's stereo sample:
+  one camera per image), the distortion under ``distortion_coefficients``, ``dist_coeffs``,
+  ``distCoeffs``, ``D`` or ``D1``/``D2``, the size under ``image_width``/``image_height`` or
+  ``width``/``height``;
+* a ROS ``camera_info`` YAML, both the calibration file (``camera_matrix: {rows, cols, data}``,
+  ``distortion_model``, ``distortion_coefficients``) and the message (``K: [9]``, ``D``,
+  ``distortion_model``, ``width``/``height``); ``plumb_bob`` and ``rational_polynomial`` are
+  OpenCV's models, others are refused.
+
+``FILE#ID`` selects one camera of a file that holds several (a COLMAP camera id, a KITTI
+projection name). The format is recognised by content, never by the file name; a file that fits
+none gives one line naming every format tried. ``#`` starts a comment in the text formats.
+Pixel coordinates follow OpenCV.
 """
 from __future__ import annotations
 
@@ -183,6 +203,12 @@ def _parse_plain(lines: list[str], where: str) -> Camera:
     if len(rows) >= 3 and all(len(r) == 3 for r in rows[:3]):
         K = np.array(rows[:3], dtype=np.float64)
         rest = [v for r in rows[3:] for v in r]
+    elif len(rows) == 3 and all(len(r) == 4 for r in rows):
+        return _camera_from_projection(np.array(rows, dtype=np.float64), where)
+    elif len(rows) == 1 and len(rows[0]) == 12 and rows[0][1] == 0.0:
+        # Twelve numbers on one line are 'fx fy cx cy' + 8 distortion coefficients unless the
+        # second one (that reading's fy) is 0: then they are a row-major 3x4 P (P[0, 1] = 0).
+        return _camera_from_projection(np.array(rows[0], dtype=np.float64).reshape(3, 4), where)
     else:
         flat = [v for r in rows for v in r]
         if len(rows[0]) >= 9 and flat[6:9] == [0.0, 0.0, 1.0]:
@@ -201,14 +227,275 @@ def _parse_plain(lines: list[str], where: str) -> Camera:
         raise IntrinsicsError(f"{where}: {exc}") from None
 
 
-def _read_lines(p: Path, what: str) -> list[str]:
-    """The non-empty lines of a text file, comments stripped; ``what`` names it in errors."""
+def _camera_from_projection(P: np.ndarray, where: str) -> Camera:
+    """K of a 3x4 projection P = K [R | t] (RQ decomposition, positive focal lengths, K[2,2] = 1)."""
+    P = np.asarray(P, dtype=np.float64)
+    if P.shape != (3, 4) or not np.all(np.isfinite(P)):
+        raise IntrinsicsError(f"{where}: a projection matrix needs 12 finite numbers (3x4)")
+    M = P[:, :3]
+    det = np.linalg.det(M)
+    if not (np.isfinite(det) and abs(det) > 1e-12 * max(1.0, float(np.abs(M).max())) ** 3):
+        raise IntrinsicsError(f"{where}: the 3x3 part of the projection matrix is singular")
+    K = cv2.decomposeProjectionMatrix(P)[0]
+    # RQ is unique up to the signs of K's columns: make the diagonal positive, then K[2,2] = 1.
+    K = K @ np.diag(np.sign(np.diag(K)))
+    K = K / K[2, 2]
+    K[np.abs(K) < 1e-12 * np.abs(K).max()] = 0.0
+    K[1, 0] = K[2, 0] = K[2, 1] = 0.0
+    K[2, 2] = 1.0
+    try:
+        return Camera(K)
+    except IntrinsicsError as exc:
+        raise IntrinsicsError(f"{where}: projection matrix: {exc}") from None
+
+
+# KITTI calib.txt: 'P0: 12 numbers' (also 'P_rect_00:' of calib_cam_to_cam.txt). Keys that do
+# not start with P ('Tr', 'R0_rect', 'Tr_velo_to_cam') are poses, never a camera.
+_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_KITTI_LINE = re.compile(rf"^\s*([A-Za-z_]\w*)\s*:\s*((?:{_NUM}\s+){{11}}{_NUM})\s*$")
+_YAML_KEY = re.compile(r"^[A-Za-z_][\w\-]*\s*:")
+# Size limit of an intrinsics file: 1 MiB holds a COLMAP cameras.txt of ~10 000 cameras; a
+# bigger file is not intrinsics and would only cost time to parse.
+MAX_INTRINSICS_BYTES = 1 << 20
+FORMATS_TRIED = ("3x3 matrix", "'fx fy cx cy [dist]'", "3x4 projection", "KITTI calib.txt",
+                 "COLMAP cameras.txt", "OpenCV FileStorage YAML/XML/JSON", "ROS camera_info YAML")
+
+
+def _unrecognised(where: str, detail: str = "") -> IntrinsicsError:
+    why = f" ({detail})" if detail else ""
+    return IntrinsicsError(
+        f"{where}: cannot parse intrinsics{why}; tried: {', '.join(FORMATS_TRIED)}"
+    )
+
+
+def _parse_kitti(text: str, where: str) -> dict[str, Camera]:
+    """Every 'P…:' projection of a KITTI calib file, in file order (other keys skipped)."""
+    cams: dict[str, Camera] = {}
+    for line in text.splitlines():
+        m = _KITTI_LINE.match(line)
+        if m and m.group(1).upper().startswith("P"):
+            vals = np.array([float(v) for v in m.group(2).split()], dtype=np.float64)
+            cams[m.group(1)] = _camera_from_projection(vals.reshape(3, 4), f"{where}: {m.group(1)}")
+    if not cams:
+        raise IntrinsicsError(f"{where}: KITTI calib file without a 'P0:' projection line")
+    return cams
+
+
+def _is_projection_list(lines: list[str]) -> bool:
+    """Several lines of exactly 12 numbers (unnamed KITTI projections P0, P1, ...)."""
+    if len(lines) < 2:
+        return False
+    toks = [[t for t in re.split(r"[\s,;]+", ln) if t] for ln in lines]
+    if not all(len(t) == 12 for t in toks):
+        return False
+    try:
+        [float(v) for t in toks for v in t]
+    except ValueError:
+        return False
+    return True
+
+
+def _sniff(text: str) -> str:
+    """'opencv', 'json', 'kitti', 'yaml', 'colmap' or 'plain' from the file's content."""
+    head = text.lstrip("\ufeff \t\r\n")
+    if head.startswith(("%YAML", "<?xml", "<opencv_storage")):
+        return "opencv"
+    if head.startswith("{"):
+        return "json"
+    if any(_KITTI_LINE.match(line) for line in text.splitlines()):
+        return "kitti"
+    first = next((ln for ln in (_strip(x) for x in text.splitlines()) if ln), "")
+    if _YAML_KEY.match(first):
+        return "yaml"
+    return "plain"
+
+
+# Keys of the structured formats, in order of preference.
+_K_KEYS = ("camera_matrix", "cameraMatrix", "camera_matrix_left", "K", "intrinsic_matrix",
+           "intrinsics", "M")
+_D_KEYS = ("distortion_coefficients", "dist_coeffs", "distCoeffs", "distortion", "dist", "D")
+_W_KEYS = ("image_width", "width", "imageWidth")
+_H_KEYS = ("image_height", "height", "imageHeight")
+# ROS distortion models that are OpenCV's own (same coefficients, same order).
+_ROS_OPENCV_MODELS = ("plumb_bob", "rational_polynomial", "")
+_MAX_NODES = 100_000
+
+
+def _cv_node_to_py(node, budget: list[int], depth: int = 0):
+    """A cv2.FileNode as plain Python (dict / list / float / str / ndarray), size-bounded."""
+    budget[0] -= 1
+    if budget[0] < 0 or depth > 64:
+        raise ValueError("too many or too deeply nested entries")
+    if node.isMap():
+        keys = list(node.keys())
+        if {"rows", "cols", "data"} <= set(keys):
+            mat = node.mat()
+            if mat is not None:
+                return np.asarray(mat, dtype=np.float64)
+        return {k: _cv_node_to_py(node.getNode(k), budget, depth + 1) for k in keys}
+    if node.isSeq():
+        return [_cv_node_to_py(node.at(i), budget, depth + 1) for i in range(node.size())]
+    if node.isInt() or node.isReal():
+        return float(node.real())
+    if node.isString():
+        return node.string()
+    return None
+
+
+def _load_opencv(text: str, where: str) -> dict:
+    """An OpenCV FileStorage document (YAML/XML/JSON) as a dict; IntrinsicsError when broken."""
+    try:
+        fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
+    except Exception as exc:  # noqa: BLE001 - cv2 raises cv2.error or SystemError here
+        raise _unrecognised(where, f"not a valid OpenCV FileStorage file: {_cv_message(exc)}") from None
+    try:
+        if not fs.isOpened():
+            raise _unrecognised(where, "OpenCV FileStorage could not open it")
+        root = fs.root()
+        try:
+            doc = _cv_node_to_py(root, [_MAX_NODES])
+        except Exception as exc:  # noqa: BLE001 - malformed nodes raise cv2.error/SystemError
+            raise _unrecognised(where, f"bad OpenCV FileStorage content: {_cv_message(exc)}") from None
+    finally:
+        fs.release()
+    if not isinstance(doc, dict):
+        raise _unrecognised(where, "OpenCV FileStorage file without a top-level mapping")
+    return doc
+
+
+def _cv_message(exc: BaseException) -> str:
+    cause = exc.__cause__ or exc
+    msg = " ".join(str(cause).split())
+    return msg.split(") ", 1)[-1][:200] if "error: (" in msg else msg[:200]
+
+
+def _load_json(text: str, where: str) -> dict:
+    import json
+
+    if '"opencv-matrix"' in text:
+        return _load_opencv(text, where)
+    try:
+        doc = json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        raise _unrecognised(where, f"bad JSON: {' '.join(str(exc).split())[:200]}") from None
+    if not isinstance(doc, dict):
+        raise _unrecognised(where, "JSON without a top-level object")
+    return doc
+
+
+def _load_yaml(text: str, where: str) -> dict:
+    try:
+        import yaml
+    except ImportError:  # pragma: no cover - PyYAML is a dependency
+        raise IntrinsicsError("reading YAML intrinsics needs PyYAML: pip install pyyaml") from None
+    try:
+        doc = yaml.safe_load(text)
+    except (yaml.YAMLError, RecursionError, ValueError, TypeError) as exc:
+        raise _unrecognised(where, f"bad YAML: {' '.join(str(exc).split())[:200]}") from None
+    if not isinstance(doc, dict):
+        raise _unrecognised(where, "YAML without a top-level mapping")
+    return doc
+
+
+def _matrix_value(value, where: str, key: str, shape: tuple[int, ...] | None) -> np.ndarray:
+    """A matrix entry (ndarray, nested lists, flat list, or ROS/OpenCV {rows, cols, data})."""
+    if isinstance(value, dict) and "data" in value:
+        value = value["data"]
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (ValueError, TypeError, OverflowError):
+        raise IntrinsicsError(f"{where}: '{key}' is not a matrix of numbers") from None
+    if arr.dtype != np.float64 or arr.size > 10_000:
+        raise IntrinsicsError(f"{where}: '{key}' is not a matrix of numbers")
+    if not np.all(np.isfinite(arr)):
+        raise IntrinsicsError(f"{where}: '{key}' has non-finite entries")
+    if shape is not None:
+        if arr.size != int(np.prod(shape)):
+            raise IntrinsicsError(
+                f"{where}: '{key}' needs {int(np.prod(shape))} numbers ({'x'.join(map(str, shape))}), "
+                f"got {arr.size}")
+        arr = arr.reshape(shape)
+    return arr.reshape(-1) if shape is None else arr
+
+
+def _first_key(doc: dict, keys: tuple[str, ...]) -> str | None:
+    return next((k for k in keys if k in doc and doc[k] is not None), None)
+
+
+def _size_value(doc: dict, keys: tuple[str, ...], where: str) -> int | None:
+    k = _first_key(doc, keys)
+    if k is None:
+        return None
+    v = doc[k]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+            or v != int(v) or v < 0 or v > 1_000_000:
+        raise IntrinsicsError(f"{where}: '{k}' must be a whole number of pixels, got {v!r}")
+    return int(v) or None  # ROS writes 0 for "unknown"
+
+
+def _camera_from_mapping(doc: dict, where: str, suffix: str = "") -> Camera:
+    """One Camera from a parsed YAML/XML/JSON mapping (see the module docstring for the keys)."""
+    kkey = _first_key(doc, tuple(k + suffix for k in _K_KEYS))
+    if kkey is None:
+        raise _unrecognised(
+            where, f"a mapping without a camera matrix (looked for {', '.join(_K_KEYS)})")
+    K = _matrix_value(doc[kkey], where, kkey, (3, 3))
+    model = doc.get("distortion_model", "")
+    if model is None:
+        model = ""
+    if not isinstance(model, str):
+        raise IntrinsicsError(f"{where}: distortion_model must be a name, got {model!r}")
+    dist = None
+    dkey = _first_key(doc, tuple(k + suffix for k in _D_KEYS))
+    if dkey is not None:
+        d = _matrix_value(doc[dkey], where, dkey, None)
+        if d.size and np.any(d != 0) and model.strip().lower() not in _ROS_OPENCV_MODELS:
+            raise IntrinsicsError(
+                f"{where}: distortion model {model!r} is not supported (plumb_bob, "
+                "rational_polynomial: OpenCV's models)")
+        dist = d if d.size else None
+    try:
+        return Camera(K, dist, _size_value(doc, _W_KEYS, where), _size_value(doc, _H_KEYS, where))
+    except IntrinsicsError as exc:
+        raise IntrinsicsError(f"{where}: {exc}") from None
+
+
+def _parse_structured(doc: dict, where: str) -> dict[str, Camera]:
+    """Cameras of a mapping: 'M1'/'M2' (OpenCV's stereo sample) give two, else one ('0')."""
+    if _first_key(doc, ("M1",)) is not None and _first_key(doc, tuple(_K_KEYS)) is None:
+        cams = {"M1": _camera_from_mapping(doc, where, "1")}
+        if _first_key(doc, ("M2",)) is not None:
+            cams["M2"] = _camera_from_mapping(doc, where, "2")
+        return cams
+    return {"0": _camera_from_mapping(doc, where)}
+
+
+def _read_text(p: Path, what: str) -> str:
+    """The text of a small UTF-8 file; IntrinsicsError when missing, binary, huge or empty."""
     if not p.is_file():
         raise IntrinsicsError(f"{what} file not found: {p}")
     try:
-        text = p.read_text(encoding="utf-8", errors="strict")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise IntrinsicsError(f"cannot read {what} file {p}: {exc}") from None
+        size = p.stat().st_size
+        if size > MAX_INTRINSICS_BYTES:
+            raise IntrinsicsError(
+                f"{p}: {size} bytes is too large for a {what} file (limit {MAX_INTRINSICS_BYTES})")
+        data = p.read_bytes()
+    except OSError as exc:
+        raise IntrinsicsError(f"cannot read {what} file {p}: {exc.strerror or exc}") from None
+    if b"\x00" in data:
+        raise IntrinsicsError(f"{p}: {what} file is binary, not text")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise IntrinsicsError(f"cannot read {what} file {p}: not UTF-8 text ({exc.reason})") from None
+    if not text.strip():
+        raise IntrinsicsError(f"{p}: {what} file is empty")
+    return text
+
+
+def _read_lines(p: Path, what: str) -> list[str]:
+    """The non-empty lines of a text file, comments stripped; ``what`` names it in errors."""
+    text = _read_text(p, what)
     lines = [s for s in (_strip(line) for line in text.splitlines()) if s]
     if not lines:
         raise IntrinsicsError(f"{p}: {what} file is empty")
@@ -216,7 +503,10 @@ def _read_lines(p: Path, what: str) -> list[str]:
 
 
 def _read_file(path: str | os.PathLike) -> tuple[list[Camera], str]:
-    """All cameras in a file, in file order (COLMAP ``#ID`` selection applied)."""
+    """All cameras in a file, in file order (``FILE#ID`` selection applied).
+
+    KITTI files give their first projection (P0) unless one is selected.
+    """
     spec = str(path)
     select = None
     p = Path(spec)
@@ -226,17 +516,46 @@ def _read_file(path: str | os.PathLike) -> tuple[list[Camera], str]:
     where = str(p)
     if p.exists() and not p.is_file():
         raise IntrinsicsError(f"intrinsics path is not a file: {where}")
-    lines = _read_lines(p, "intrinsics")
-    if _is_colmap(lines):
-        cams = _parse_colmap(lines, where)
-        if select is not None:
-            if select not in cams:
-                raise IntrinsicsError(f"{where}: no camera with id {select}")
-            return [cams[select]], where
-        return list(cams.values()), where
+    text = _read_text(p, "intrinsics")
+    kind = _sniff(text)
+    cams: dict[str, Camera]
+    if kind in ("opencv", "json", "yaml"):
+        load = {"opencv": _load_opencv, "json": _load_json, "yaml": _load_yaml}[kind]
+        cams = _parse_structured(load(text, where), where)
+    elif kind == "kitti":
+        cams = _parse_kitti(text, where)
+        if select is None:
+            return [next(iter(cams.values()))], where
+    else:
+        lines = [s for s in (_strip(line) for line in text.splitlines()) if s]
+        if not lines:
+            raise IntrinsicsError(f"{p}: intrinsics file is empty")
+        if _is_colmap(lines):
+            cams = _parse_colmap(lines, where)
+        elif _is_projection_list(lines):
+            # KITTI odometry's calib.txt as some copies have it: P0, P1, ... without the names.
+            cams = {f"P{i}": _camera_from_projection(
+                np.array(_numbers(ln, where)).reshape(3, 4), f"{where}: P{i}")
+                for i, ln in enumerate(lines)}
+            if select is None:
+                return [cams["P0"]], where
+        else:
+            if select is not None:
+                raise IntrinsicsError(
+                    f"{where}: '#ID' selection works only for files with several cameras "
+                    "(COLMAP cameras.txt, KITTI calib.txt)")
+            try:
+                return [_parse_plain(lines, where)], where
+            except IntrinsicsError as exc:
+                if "cannot parse numbers" in str(exc):
+                    raise _unrecognised(where, str(exc).split(": ", 1)[-1]) from None
+                raise
     if select is not None:
-        raise IntrinsicsError(f"{where}: '#ID' selection works only for COLMAP cameras.txt")
-    return [_parse_plain(lines, where)], where
+        if select not in cams:
+            raise IntrinsicsError(
+                f"{where}: no camera with id {select} (has {', '.join(cams) or 'none'})")
+        return [cams[select]], where
+    return list(cams.values()), where
 
 
 def load_camera(path: str | os.PathLike) -> Camera:
@@ -346,10 +665,13 @@ def load_camera_table(path: str | os.PathLike) -> CameraTable:
       distortion its ``#`` header may note (``k1=.. k2=.. p1=.. p2=..``);
     * a COLMAP ``cameras.txt``: one camera serves every image; several need the ``images.txt``
       next to it, which says which camera each image name uses;
-    * any single-camera file ``load_camera`` reads (3×3, ``fx fy cx cy``): for every image.
+    * any single-camera file ``load_camera`` reads (3×3, ``fx fy cx cy``, 3×4, KITTI, OpenCV,
+      ROS): for every image.
     """
     p = Path(path)
     where = str(p)
+    if p.is_file() and _sniff(_read_text(p, "cameras")) in ("opencv", "json", "yaml", "kitti"):
+        return CameraTable({}, load_camera(p), where)  # one camera (KITTI: P0) for every image
     lines = _read_lines(p, "cameras")
     first = lines[0].split()
     if _is_colmap(lines):

@@ -106,11 +106,15 @@ def load_pose_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 @main.command()
 @click.argument("img1", type=click.Path(dir_okay=True, path_type=Path))
 @click.argument("img2", type=click.Path(dir_okay=True, path_type=Path))
-@click.option("--K", "k_file", required=True, type=click.Path(path_type=Path),
+@click.option("--K", "k_file", default=None, type=click.Path(path_type=Path),
               help="Intrinsics of image 1 (and of image 2 unless --K2): 3x3 text, "
-                   "'fx fy cx cy [dist]' or COLMAP cameras.txt.")
+                   "'fx fy cx cy [dist]', 3x4 projection, KITTI calib.txt (FILE#P2 picks P2), "
+                   "COLMAP cameras.txt (FILE#ID), OpenCV YAML/XML/JSON, ROS camera_info YAML. "
+                   "Without it: EXIF, else the focal length estimated from the pair.")
 @click.option("--K2", "k2_file", type=click.Path(path_type=Path), default=None,
-              help="Intrinsics of image 2 when they differ.")
+              help="Intrinsics of image 2 when they differ (alone: image 1 from EXIF/the pair).")
+@click.option("--no-exif", is_flag=True,
+              help="Without --K: ignore EXIF and estimate the focal length from the pair.")
 @click.option("--method", default=None,
               help="Estimator (default: the pipeline's DEFAULT_METHOD). One of: "
                    "ransac, magsac, accurate, poselib, ratio+X, vsformer, vsformer+X.")
@@ -132,9 +136,10 @@ def load_pose_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 def pair(img1: Path, img2: Path, k_file: Path, k2_file: Path | None, method: str | None,
          threshold: float, prob: float, max_iters: int, weights: str, backend: str,
          onnx_file: Path | None, device: str, gt_file: Path | None, json_out: Path | None,
-         npz_out: Path | None, viz_out: Path | None, max_size: int, quiet: bool) -> None:
+         npz_out: Path | None, viz_out: Path | None, max_size: int, quiet: bool,
+         no_exif: bool = False) -> None:
     """Relative pose of IMG2 with respect to IMG1 (x2 = R x1 + t, |t| = 1)."""
-    from vsmatch.camera import load_cameras
+    from vsmatch.camera import load_camera, load_cameras
     from vsmatch.geometry import rotation_error_deg, translation_error_deg
     from vsmatch.pipeline import DEFAULT_METHOD, TwoViewEstimator
 
@@ -144,12 +149,17 @@ def pair(img1: Path, img2: Path, k_file: Path, k2_file: Path | None, method: str
     for out in (json_out, npz_out, viz_out):
         if out is not None and not out.parent.is_dir():
             raise InputError(f"output folder does not exist: {out.parent}")
-    cam0, cam1 = load_cameras(k_file, k2_file)
+    if k_file is not None:
+        cam0, cam1 = load_cameras(k_file, k2_file)
+    else:  # None: from EXIF or the pair (pipeline.estimate_with_guesses)
+        cam0, cam1 = None, (load_camera(k2_file) if k2_file is not None else None)
     gt = load_pose_file(gt_file) if gt_file is not None else None
     est = TwoViewEstimator(method=method, weights=weights, backend=backend, device=device,
                            threshold=threshold, prob=prob, max_iters=max_iters,
                            onnx=str(onnx_file) if onnx_file else None, max_size=max_size)
-    res = est.estimate(img1, img2, cam0, cam1)
+    res = est.estimate(img1, img2, cam0, cam1, use_exif=not no_exif)
+    for warning in res.warnings:
+        click.echo(f"warning: {warning}", err=True)
 
     errors = None
     if gt is not None:
@@ -157,15 +167,13 @@ def pair(img1: Path, img2: Path, k_file: Path, k2_file: Path | None, method: str
                   "translation_error_deg": translation_error_deg(res.t, gt[1])}
     if json_out is not None or npz_out is not None:
         doc = res.to_dict()
-        doc.update({"image0": str(img1), "image1": str(img2),
-                    "K0": cam0.K.tolist(), "K1": cam1.K.tolist()})
+        doc.update({"image0": str(img1), "image1": str(img2)})
         if errors:
             doc.update(errors)
         if json_out is not None:
             _write_json(json_out, doc)
         if npz_out is not None:
             arrays = res.arrays()
-            arrays.update({"K0": cam0.K, "K1": cam1.K})
             if errors:
                 arrays.update({k: np.array(v) for k, v in errors.items()})
             _write_npz(npz_out, arrays)
@@ -193,6 +201,10 @@ def _print_result(res, errors: dict | None) -> None:
     info = Table(show_header=False)
     info.add_row("matches", str(res.num_matches))
     info.add_row("inliers", str(res.num_inliers))
+    for i, (K, src) in enumerate(((res.K0, res.K0_source), (res.K1, res.K1_source))):
+        if K is not None:
+            info.add_row(f"K{i} ({src})", f"fx {K[0, 0]:.2f}  fy {K[1, 1]:.2f}  "
+                                          f"cx {K[0, 2]:.2f}  cy {K[1, 2]:.2f}")
     if errors:
         info.add_row("rotation error", f"{errors['rotation_error_deg']:.3f}°")
         info.add_row("translation error", f"{errors['translation_error_deg']:.3f}°")
@@ -218,6 +230,11 @@ def _print_result(res, errors: dict | None) -> None:
               help="Robust estimators' inlier threshold in pixels.")
 @click.option("--cameras", type=click.Path(path_type=Path), default=None,
               help="cameras.txt whose '#' header notes the distortion (default: ROOT/cameras.txt).")
+@click.option("--intrinsics", type=click.Choice(["gt", "exif", "estimated"]), default="gt",
+              show_default=True,
+              help="K the estimators get: the pairs file's (gt); EXIF, else estimated from the "
+                   "pair (exif, as 'pair' without --K); always estimated from the pair "
+                   "(estimated). The GT K still labels inliers and measures the focal error.")
 @click.option("--pair-filter", default=None, help="Keep pairs whose 'name0 name1' matches this regex.")
 @click.option("--every", default=1, show_default=True, type=int, help="Take every K-th pair.")
 @click.option("--max-pairs", default=None, type=int, help="Stop after N pairs (after --every).")
@@ -236,7 +253,7 @@ def eval_cmd(pairs_file: Path, root: Path, methods: str, weights: str, backend: 
              onnx_file: Path | None, device: str, threshold: float, cameras: Path | None,
              pair_filter: str | None, every: int, max_pairs: int | None, workers: int,
              threads: int, cache_dir: Path | None, json_out: Path | None, max_size: int,
-             quiet: bool) -> None:
+             quiet: bool, intrinsics: str = "gt") -> None:
     """Evaluate methods on a pairs file with ground truth (AUC, mAP, errors, P/R/F, time)."""
     from rich.console import Console
 
@@ -249,7 +266,7 @@ def eval_cmd(pairs_file: Path, root: Path, methods: str, weights: str, backend: 
         pairs_file, root, method_list, weights=weights, backend=backend, device=device,
         onnx=onnx_file, threshold=threshold, cameras=cameras, pair_filter=pair_filter,
         every=every, max_pairs=max_pairs, workers=workers, threads=threads, cache_dir=cache_dir,
-        progress=not quiet, console=err_console, max_size=max_size,
+        progress=not quiet, console=err_console, max_size=max_size, intrinsics=intrinsics,
     )
     if json_out is not None:
         ev.write_report(report, json_out)

@@ -196,6 +196,11 @@ class EvalSettings:
     threads: int = 1
     cache_dir: str | None = None  # FeatureCache's on-disk cache (None: in memory only)
     max_size: int = DEFAULT_MAX_SIZE  # longer side SIFT runs at (features.detect; 0 = full)
+    # Where the estimators' K come from (INTRINSICS_MODES): 'gt' the pairs file's K; 'exif' the
+    # image's EXIF, else the focal length estimated from the pair (what `vsmatch pair` does
+    # without --K); 'estimated' always from the pair (EXIF ignored). The GT K still labels the
+    # inliers and measures the focal error.
+    intrinsics: str = "gt"
 
 
 def _none_if_inf(x: float | None) -> float | None:
@@ -235,6 +240,13 @@ class PairEvaluator:
         t_front = time.perf_counter() - t0
         cam0 = Camera(pair.K0, self.dist, int(f0.image_size[0]), int(f0.image_size[1]))
         cam1 = Camera(pair.K1, self.dist, int(f1.image_size[0]), int(f1.image_size[1]))
+        self._guesses = None
+        if self.settings.intrinsics != "gt":
+            from vsmatch.intrinsics import guess_camera
+
+            use_exif = self.settings.intrinsics == "exif"
+            self._guesses = (guess_camera(self.root / pair.name0, f0.image_size, use_exif),
+                             guess_camera(self.root / pair.name1, f1.image_size, use_exif))
         kpts0, kpts1 = f0.features.keypoints, f1.features.keypoints
         gt_mask = gt_inlier_mask(kpts0, kpts1, matches.matches, cam0, cam1, pair.R, pair.t)
         record: dict[str, Any] = {
@@ -254,17 +266,21 @@ class PairEvaluator:
 
     def _run_method(self, method, kpts0, kpts1, matches, cam0, cam1, img0, img1, pair, gt_mask) -> dict[str, Any]:
         from vsmatch.geometry import rotation_error_deg, translation_error_deg
-        from vsmatch.pipeline import estimate_from_matches
+        from vsmatch.pipeline import estimate_from_matches, estimate_with_guesses
 
         out: dict[str, Any] = {"err_R": None, "err_t": None, "num_inliers": 0, "time": None,
                                "precision": 0.0, "recall": 0.0, "f1": 0.0, "failure": None}
         t0 = time.perf_counter()
         try:
-            res = estimate_from_matches(
-                kpts0, kpts1, matches, cam0, cam1, img0, img1, method,
-                pruner=self.pruner if needs_network([method]) else None,
-                threshold=self.settings.threshold,
-            )
+            kw = dict(pruner=self.pruner if needs_network([method]) else None,
+                      threshold=self.settings.threshold)
+            if self._guesses is None:
+                res = estimate_from_matches(kpts0, kpts1, matches, cam0, cam1, img0, img1,
+                                            method, **kw)
+            else:
+                res = estimate_with_guesses(kpts0, kpts1, matches, *self._guesses, img0, img1,
+                                            method, **kw)
+                out.update(focal_record(res, cam0, cam1))
         except Exception as exc:  # noqa: BLE001 - as_known decides; bugs are re-raised
             known = as_known(exc)
             if known is None:
@@ -286,6 +302,21 @@ class PairEvaluator:
         out["err_R"] = float(rotation_error_deg(np.asarray(res.R), pair.R))
         out["err_t"] = float(translation_error_deg(np.asarray(res.t).reshape(3), pair.t))
         return out
+
+
+INTRINSICS_MODES = ("gt", "exif", "estimated")
+
+
+def focal_record(res, cam0, cam1) -> dict[str, Any]:
+    """Per-pair focal lengths used (mean of fx, fy), their relative error against the GT in
+    percent, where they came from, and the estimation's warnings."""
+    rec: dict[str, Any] = {"warnings": list(res.warnings)}
+    for i, (K, src, gt) in enumerate(((res.K0, res.K0_source, cam0), (res.K1, res.K1_source, cam1))):
+        f = 0.5 * (float(K[0, 0]) + float(K[1, 1]))
+        rec[f"focal{i}"] = f
+        rec[f"focal_err{i}_pct"] = 100.0 * abs(f - gt.mean_focal) / gt.mean_focal
+        rec[f"K{i}_source"] = src
+    return rec
 
 
 def gt_inlier_mask(
@@ -350,7 +381,18 @@ def summarize_method(records: Sequence[dict[str, Any]], method: str) -> dict[str
     maps = pose_map(errs, MAP_THRESHOLDS)
     times = [row["time"] for row in rows if row["time"] is not None]
     n = len(rows)
+    focal = {}
+    if any("focal0" in row for row in rows):
+        # Both images of every pair; a pair that failed before a focal was chosen counts as +inf.
+        ferr = [row.get(f"focal_err{i}_pct") for row in rows for i in (0, 1)]
+        focal = {
+            "median_focal_err_pct": median_or_inf(ferr),
+            "focal_within_3pct": float(np.mean(_as_errors(ferr) < 3.0)) if ferr else 0.0,
+            "focal_fallbacks": sum(1 for row in rows
+                                   if "prior" in (row.get("K0_source"), row.get("K1_source"))),
+        }
     return {
+        **focal,
         "auc5": aucs[0],
         "auc10": aucs[1],
         "auc20": aucs[2],
@@ -483,6 +525,7 @@ def build_report(
             "threshold_px": settings.threshold,
             "dist": settings.dist,
             "gt_epi_threshold": GT_EPI_THRESHOLD,
+            "intrinsics": settings.intrinsics,
         },
         "num_pairs": len(records),
         "frontend_time_per_pair": float(np.median(front)) if front else None,
@@ -517,6 +560,7 @@ def write_report(report: dict[str, Any], path: str | Path) -> None:
 
 
 _INF_IF_NULL = ("median_err_R", "median_err_t", "median_err_pose")
+# (median_focal_err_pct is only present with --intrinsics exif/estimated)
 
 
 def load_report(path: str | Path) -> dict[str, Any]:
@@ -534,6 +578,8 @@ def load_report(path: str | Path) -> dict[str, Any]:
         for key in _INF_IF_NULL:
             if summary.get(key) is None:
                 summary[key] = math.inf
+        if "median_focal_err_pct" in summary and summary["median_focal_err_pct"] is None:
+            summary["median_focal_err_pct"] = math.inf
     return report
 
 
@@ -547,6 +593,9 @@ def render_table(report: dict[str, Any], title: str | None = None):
     # Short headers so the table fits 120 columns; the README explains each one.
     cols = ["method", "AUC@5", "AUC@10", "AUC@20", "mAP5", "mAP10", "mAP20",
             "med eR°", "med et°", "fail", "P", "R", "F", "s/pair"]
+    with_focal = any("median_focal_err_pct" in s for s in report["methods"].values())
+    if with_focal:
+        cols += ["med f err%", "f prior"]
     for c in cols:
         table.add_column(c, justify="left" if c == "method" else "right")
 
@@ -563,6 +612,8 @@ def render_table(report: dict[str, Any], title: str | None = None):
             deg(s["median_err_R"]), deg(s["median_err_t"]), f"{s['failures']}/{s['num_pairs']}",
             pct(s["precision"]), pct(s["recall"]), pct(s["f1"]),
             "-" if s["time_per_pair"] is None else f"{s['time_per_pair']:.3f}",
+            *((deg(s.get("median_focal_err_pct")), str(s.get("focal_fallbacks", 0)))
+              if with_focal else ()),
         )
     return table
 
@@ -607,8 +658,11 @@ def evaluate_file(
     progress: bool = True,
     console=None,
     max_size: int = DEFAULT_MAX_SIZE,
+    intrinsics: str = "gt",
 ) -> dict[str, Any]:
     """Everything ``vsmatch eval`` does except printing: read, select, run, summarise."""
+    if intrinsics not in INTRINSICS_MODES:
+        raise InputError(f"intrinsics must be one of {', '.join(INTRINSICS_MODES)}, got {intrinsics!r}")
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"--root is not a folder: {root}")
@@ -621,6 +675,7 @@ def evaluate_file(
         max_size=check_max_size(max_size),
         dist=resolve_distortion(pairs_file, root, cameras),
         cache_dir=None if cache_dir is None else str(cache_dir),
+        intrinsics=intrinsics,
     )
     records = run_eval(pairs, root, settings, workers=workers, progress=progress, console=console)
     meta = {

@@ -112,6 +112,26 @@ class PoseResult:
     mutual: np.ndarray | None = None
     image_size0: tuple[int, int] | None = None
     image_size1: tuple[int, int] | None = None
+    # The intrinsics used (see vsmatch/intrinsics.py): K (3, 3) of each image, where each came
+    # from ('file', 'exif', 'estimated', 'prior'), the warnings of the focal-length estimation,
+    # and the matches the robust stage saw (M,) bool (the network's kept set, the ratio test's
+    # survivors, or all matches), from which a focal length is estimated.
+    K0: np.ndarray | None = None
+    K1: np.ndarray | None = None
+    K0_source: str = "file"
+    K1_source: str = "file"
+    warnings: list[str] = field(default_factory=list)
+    candidates: np.ndarray | None = None
+
+    @property
+    def F(self) -> np.ndarray | None:
+        """Fundamental matrix (3, 3), F = K1⁻ᵀ E K0⁻¹ (x1ᵀ F x0 = 0 in undistorted pixels),
+        unit Frobenius norm; None when the K are unknown."""
+        if self.K0 is None or self.K1 is None:
+            return None
+        from vsmatch.intrinsics import fundamental_from_essential
+
+        return fundamental_from_essential(self.E, self.K0, self.K1)
 
     @property
     def num_matches(self) -> int:
@@ -141,6 +161,12 @@ class PoseResult:
             "timings": {k: float(v) for k, v in self.timings.items()},
             "image_size0": list(self.image_size0) if self.image_size0 else None,
             "image_size1": list(self.image_size1) if self.image_size1 else None,
+            "K0": None if self.K0 is None else np.asarray(self.K0).tolist(),
+            "K1": None if self.K1 is None else np.asarray(self.K1).tolist(),
+            "K0_source": self.K0_source,
+            "K1_source": self.K1_source,
+            "F": None if self.F is None else self.F.tolist(),
+            "warnings": list(self.warnings),
             "keypoints0": np.round(self.keypoints0.astype(np.float64), 3).tolist(),
             "keypoints1": np.round(self.keypoints1.astype(np.float64), 3).tolist(),
             "matches": self.matches.tolist(),
@@ -162,6 +188,10 @@ class PoseResult:
                        else np.zeros(self.num_matches, bool)),
             "method": np.array(self.method), "threshold": np.array(float(self.threshold)),
             "num_matches": np.array(self.num_matches), "num_inliers": np.array(self.num_inliers),
+            **({} if self.K0 is None or self.K1 is None else {
+                "K0": np.asarray(self.K0, np.float64), "K1": np.asarray(self.K1, np.float64),
+                "F": self.F}),
+            "K0_source": np.array(self.K0_source), "K1_source": np.array(self.K1_source),
         }
 
 
@@ -254,6 +284,7 @@ def estimate_from_matches(
 
     kw = dict(threshold=threshold, prob=prob, max_iters=max_iters)
     inliers = np.zeros(M, bool)
+    candidates = np.ones(M, bool)
     scores: np.ndarray | None = None
     if prefix == "vsformer":
         if model_img0 is None or model_img1 is None:
@@ -266,6 +297,8 @@ def estimate_from_matches(
         with _Timer(timings, "prune"):
             out = pruner(xn, model_img0, model_img1, side=side) if names else pruner(xn, model_img0, model_img1)
         scores = np.asarray(out.scores, np.float32).reshape(M)
+        candidates = np.zeros(M, bool)
+        candidates[np.asarray(out.kept, np.int64).reshape(-1)] = True
         if rob is None:
             E = np.asarray(out.E, np.float64).reshape(3, 3)
             thr_n = float(threshold) / robust.mean_focal(cam0, cam1)
@@ -288,6 +321,8 @@ def estimate_from_matches(
             raise TooFewMatchesError(
                 f"only {len(idx)} matches pass the ratio test; at least {MIN_MATCHES} are needed"
             )
+        candidates = np.zeros(M, bool)
+        candidates[idx] = True
         with _Timer(timings, "robust"):
             E, m = robust.estimate_essential(p0[idx], p1[idx], cam0, cam1, rob, **kw)
         inliers[idx[m]] = True
@@ -311,8 +346,72 @@ def estimate_from_matches(
         R=R, t=t, E=np.asarray(E, np.float64).reshape(3, 3), inliers=inliers, scores=scores,
         keypoints0=k0, keypoints1=k1, matches=mi, method=method, threshold=float(threshold),
         timings=timings, ratios=np.asarray(matches.ratios, np.float32),
-        mutual=np.asarray(matches.mutual, bool),
+        mutual=np.asarray(matches.mutual, bool), K0=cam0.K.copy(), K1=cam1.K.copy(),
+        candidates=candidates,
     )
+
+
+def estimate_with_guesses(
+    kpts0: np.ndarray,
+    kpts1: np.ndarray,
+    matches: Matches,
+    guess0,
+    guess1,
+    model_img0: np.ndarray | None = None,
+    model_img1: np.ndarray | None = None,
+    method: str = DEFAULT_METHOD,
+    pruner: Any = None,
+    threshold: float = 1.0,
+    prob: float = 0.999,
+    max_iters: int = 10000,
+    timings: dict[str, float] | None = None,
+) -> PoseResult:
+    """:func:`estimate_from_matches` when an image's focal length may be unknown.
+
+    guess0/guess1: ``intrinsics.CameraGuess`` (a file or EXIF camera, or the prior). With a
+    prior, the first pass (network normalisation included) runs with it, the focal length is
+    estimated on the matches the robust stage saw (:func:`intrinsics.estimate_focals`, one
+    focal when ``intrinsics.same_camera``), and the calibrated estimation runs again with it.
+    When it is not recoverable the prior stays, with a warning in ``PoseResult.warnings``.
+    """
+    from vsmatch.intrinsics import centred_camera, estimate_focals, same_camera
+
+    timings = {} if timings is None else timings
+    kw = dict(model_img0=model_img0, model_img1=model_img1, method=method, pruner=pruner,
+              threshold=threshold, prob=prob, max_iters=max_iters, timings=timings)
+    res = estimate_from_matches(kpts0, kpts1, matches, guess0.camera, guess1.camera, **kw)
+    warnings = [w for w in (guess0.warning, guess1.warning) if w]
+    sources = [guess0.source, guess1.source]
+    if "prior" in sources:
+        prefix, _ = parse_method(method)
+        sel = res.candidates if prefix and res.candidates is not None else res.inliers
+        mi = res.matches[sel]
+        p0 = np.asarray(kpts0, np.float64).reshape(-1, 2)[mi[:, 0]]
+        p1 = np.asarray(kpts1, np.float64).reshape(-1, 2)[mi[:, 1]]
+        known = [None if s == "prior" else g.camera.mean_focal
+                 for s, g in zip(sources, (guess0, guess1))]
+        with _Timer(timings, "focal"):
+            est = estimate_focals(p0, p1, guess0.size, guess1.size, known[0], known[1],
+                                  shared=same_camera(guess0, guess1), threshold=threshold)
+        if est.ok:
+            cams = [guess0.camera, guess1.camera]
+            for i, f in enumerate((est.focal0, est.focal1)):
+                if f is not None:
+                    cams[i] = centred_camera(f, (guess0, guess1)[i].size)
+                    sources[i] = "estimated"
+            try:
+                res = estimate_from_matches(kpts0, kpts1, matches, cams[0], cams[1], **kw)
+            except EstimationError as exc:
+                sources = [guess0.source, guess1.source]
+                warnings.append(f"the estimated focal length gave no pose ({exc}); using the prior")
+        else:
+            which = " and ".join(f"image {i}" for i, s in enumerate(sources) if s == "prior")
+            warnings.append(
+                f"focal length of {which} not recoverable from this pair: {est.reason}; using "
+                "the prior 1.2 x max(w, h) (pass --K for a reliable pose)")
+    res.K0_source, res.K1_source = sources
+    res.warnings = warnings
+    return res
 
 
 ImageLike = "str | os.PathLike | np.ndarray"
@@ -367,17 +466,30 @@ class TwoViewEstimator:
         with _Timer(t, "sift"):
             return extract(to_rgb_uint8(img), self.num_features, self.max_size)
 
-    def estimate(self, img0: Any, img1: Any, K0: CameraLike, K1: CameraLike | None = None,
-                 method: str | None = None) -> PoseResult:
-        """Pose of image 1 relative to image 0 (x1 = R x0 + t)."""
+    def estimate(self, img0: Any, img1: Any, K0: CameraLike | None = None,
+                 K1: CameraLike | None = None, method: str | None = None,
+                 use_exif: bool = True) -> PoseResult:
+        """Pose of image 1 relative to image 0 (x1 = R x0 + t).
+
+        K0/K1: intrinsics (K1 defaults to K0). Without K0 (and K1) an image's K comes from its
+        EXIF (``use_exif``), else its focal length is estimated from the pair
+        (:func:`estimate_with_guesses`); ``PoseResult.K0_source``/``K1_source`` say which.
+        """
+        from vsmatch.intrinsics import CameraGuess, guess_camera
+
         t_start = time.perf_counter()
         timings: dict[str, float] = {}
-        cam0 = as_camera(K0)
+        cam0 = as_camera(K0) if K0 is not None else None
         cam1 = as_camera(K1) if K1 is not None else cam0
         f0 = self.features(img0, timings)
         f1 = self.features(img1, timings)
-        _check_size(cam0, f0.image_size, 0)
-        _check_size(cam1, f1.image_size, 1)
+        if cam0 is not None:
+            _check_size(cam0, f0.image_size, 0)
+        if cam1 is not None:
+            _check_size(cam1, f1.image_size, 1)
+        guesses = [CameraGuess(cam, "file", image_size=f.image_size) if cam is not None
+                   else guess_camera(img, f.image_size, use_exif)
+                   for cam, img, f in ((cam0, img0, f0), (cam1, img1, f1))]
         with _Timer(timings, "match"):
             matches = match_nn(f0.features, f1.features)
         method = self.method if method is None else method
@@ -385,8 +497,8 @@ class TwoViewEstimator:
             with _Timer(timings, "load model"):  # the first pair pays for it: say so
                 self.pruner  # noqa: B018 - loads it
         pruner = self.pruner if is_vsformer(method) else None
-        res = estimate_from_matches(
-            f0.features.keypoints, f1.features.keypoints, matches, cam0, cam1,
+        res = estimate_with_guesses(
+            f0.features.keypoints, f1.features.keypoints, matches, guesses[0], guesses[1],
             f0.model_image, f1.model_image, method=method, pruner=pruner,
             threshold=self.threshold, prob=self.prob, max_iters=self.max_iters, timings=timings,
         )
@@ -426,7 +538,11 @@ def _check_size(cam: Camera, size: tuple[int, int], which: int) -> None:
         )
 
 
-def estimate_pose(img0: Any, img1: Any, K0: CameraLike, K1: CameraLike | None = None,
-                  method: str = DEFAULT_METHOD, **kwargs: Any) -> PoseResult:
-    """The whole flow for one pair: ``TwoViewEstimator(method, **kwargs).estimate(...)``."""
+def estimate_pose(img0: Any, img1: Any, K0: CameraLike | None = None,
+                  K1: CameraLike | None = None, method: str = DEFAULT_METHOD,
+                  **kwargs: Any) -> PoseResult:
+    """The whole flow for one pair: ``TwoViewEstimator(method, **kwargs).estimate(...)``.
+
+    Without K0 the intrinsics come from EXIF or the pair itself (see ``TwoViewEstimator.estimate``).
+    """
     return TwoViewEstimator(method=method, **kwargs).estimate(img0, img1, K0, K1)
