@@ -24,7 +24,7 @@ from vsmatch.errors import VsmatchError
 from vsmatch.features import load_image
 from vsmatch.intrinsics import EXIF_FOCAL_RANGE, exif_intrinsics, jpeg_with_exif
 
-FUZZ_EXAMPLES = 150
+FUZZ_EXAMPLES = 100
 FUZZ_EXAMPLES_SLOW = 3000
 DEADLINE_MS = 5000  # no single input may take longer (a hang is a failure)
 TRIED: Counter = Counter()

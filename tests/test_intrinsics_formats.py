@@ -185,3 +185,14 @@ def test_all_formats_give_the_same_pose_as_the_3x3_file(shared_data: Path, tmp_p
         res = est.estimate(imgs[0], imgs[1], k)
         assert res.K0_source == "file"
         assert np.array_equal(res.R, ref.R) and np.array_equal(res.t, ref.t), k
+
+
+def test_cli_names_the_formats_tried(tmp_path: Path, shared_data: Path) -> None:
+    from conftest import run_cli
+
+    img = sorted((shared_data / "kitti").rglob("*.png"))[0]
+    bad = write(tmp_path, "camera.yaml", "camera: {fx: 1}\n")
+    r = run_cli("pair", img, img, "--K", bad)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "tried:" in lines[0] and "ROS camera_info YAML" in lines[0]
