@@ -1,35 +1,27 @@
-"""VSFormer inference speed: ms per pair, peak memory, FLOPs, speed-up over the plain path.
+"""VSFormer forward speed at N correspondences: the official code, ours in every precision, ONNX.
 
-    python bench/model_speed.py [--sizes 500,1000,2000,4000] [--threads T] [--repeats R]
-                                [--variant default|light] [--allocator mallopt|tcmalloc|system]
-                                [--omp-wait passive|active] [--no-reference]
+    python bench/model_speed.py [--official DIR] [--onnx FILE] [--sizes 2000] [--repeats 7]
+                                [--threads 1] [--weights FILE.pth] [--no-reference]
 
-For every N it runs, each in a fresh worker process (so the peak RSS belongs to that
-configuration alone), one pair (batch 1, float32, eval, ``torch.inference_mode``) with
+Everything runs in one process, on the same synthetic pair (``vsmatch.export.sample_input``),
+with the same weights, alternating between the candidates on every repeat, so that the load of
+this shared machine hits them alike:
 
-* ``fast``: the network as shipped (folded eval BatchNorm, per-point edge projections,
-  query-chunked length-similarity attention, SDPA), and
-* ``reference``: the same layers written plainly (``VSFormer.set_fast(False)``: BatchNorm
-  after every norm, the (n, k, 2C) edge tensor, full (B, h, n, n) attention matrices),
+* ``official``: the official ``VSFormer`` from ``--official DIR`` (a copy of
+  github.com/sugar-fly/VSFormer holding ``models/`` and ``config.py``, patched only for CPU as
+  ``../shared/fixtures/official/FIXTURES.md`` says: ``torch.symeig`` -> ``torch.linalg.eigh``,
+  no ``.cuda()``; needs ``einops``).  It is not in this repository.  Without it, no ratio
+  against the official code is printed: this bench prints ratios only against baselines it ran.
+* ``reference``: our network on the plain eager path (``VSFormer.set_fast(False)``).
+* ``fp32``, ``bf16``: ``TorchPruner`` with that precision (``vsmatch.runtime.precision``); the
+  bf16 row also reports how much of the float32 kept set it keeps (the accuracy check's first
+  half; the held-out AUC half is ``bench/precision_check.py``).
+* ``onnx``: ``OnnxPruner(--onnx FILE)`` when a graph is given (its own weights; speed only).
 
-and prints the median and minimum wall time per pair, the process CPU time per pair (all
-threads), the peak RSS, the model's GFLOP per pair (matrix products and convolutions, counted
-with ``torch.utils.flop_counter`` with attention in its matmul form) and the GFLOP/s achieved
-per second of wall time (the JSON also has them per CPU-second).  The
-official code, patched only to run on a CPU, takes about 8 s per pair at N = 2000 on this
-2-core machine (``../shared/design.md``); that figure is quoted, not re-measured (no official
-code is vendored here).  The last line is one JSON object with every figure.
-
-Environment (set before torch loads, and reported):
-* allocator: ``mallopt`` (default) raises glibc's mmap/trim thresholds in-process
-  (``vsmatch.runtime.torch_backend.tune_malloc``, what TorchPruner does); ``tcmalloc``
-  re-executes the worker with ``LD_PRELOAD`` of Debian's libtcmalloc_minimal.so.4
-  (``apt-get install libtcmalloc-minimal4``); ``system`` leaves glibc alone.
-* OpenMP wait policy: ``passive`` (default).  On this shared machine two spinning OpenMP
-  threads competing with other processes were measured 25x slower than one thread; passive
-  waiting removes that without costing anything measurable when the machine is idle.
-Allocator and scheduler effects are large and erratic here: read medians, and compare
-figures only within one run.
+The weights: ``--weights`` (an official-format ``.pth``; default the random official-format
+fixture) go into both the official model and ours.  Times: median CPU time of the process
+(``time.process_time``, all threads; the steadier figure on a loaded machine) and median wall
+time per forward.  The last line is one JSON object with every figure, the CPU and its load.
 """
 from __future__ import annotations
 
@@ -37,143 +29,130 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-TCMALLOC = "/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4"
-OFFICIAL_MS_N2000 = 8000.0  # design.md: official code patched for CPU, N = 2000, batch 1
+sys.path.insert(0, str(REPO))
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads (vsmatch/__init__.py)
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from vsmatch.export import sample_input  # noqa: E402
+from vsmatch.model.official import load_official  # noqa: E402
+from vsmatch.runtime.precision import cpu_description, kept_agreement  # noqa: E402
+from vsmatch.runtime.torch_backend import TorchPruner, tune_malloc  # noqa: E402
+
+FIXTURE = REPO.parent / "shared" / "fixtures" / "official" / "official_format_random.pth"
 
 
-def _worker(args: argparse.Namespace) -> None:
-    """One (N, path) configuration; prints one JSON line."""
-    import resource
-
-    import torch
-
-    if args.allocator == "mallopt":
-        from vsmatch.runtime.torch_backend import tune_malloc
-
-        tune_malloc()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    from vsmatch.model import VSFormer, VSFormerConfig
-
-    torch.manual_seed(0)
-    net = VSFormer(VSFormerConfig(variant=args.variant)).eval().set_fast(args.path == "fast")
-    N = args.n
-    g = torch.Generator().manual_seed(N)
-    x = torch.rand(1, 1, N, 4, generator=g) - 0.5
-    img1 = (torch.rand(1, 3, 120, 160, generator=g) * 255).round()
-    img2 = (torch.rand(1, 3, 120, 160, generator=g) * 255).round()
-    wall, cpu = [], []
-    with torch.inference_mode():
-        net(x, img1, img2)  # warm-up: allocator, oneDNN primitives
-        for _ in range(args.repeats):
-            t0, c0 = time.perf_counter(), time.process_time()
-            net(x, img1, img2)
-            wall.append(time.perf_counter() - t0)
-            cpu.append(time.process_time() - c0)
-    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    gflop = None
-    if args.path == "fast":
-        from torch.nn.attention import SDPBackend, sdpa_kernel
-        from torch.utils.flop_counter import FlopCounterMode
-
-        counter = FlopCounterMode(display=False)
-        with torch.inference_mode(), sdpa_kernel(SDPBackend.MATH), counter:
-            net(x, img1, img2)
-        gflop = counter.get_total_flops() / 1e9
-    print(json.dumps({
-        "N": N, "path": args.path, "threads": torch.get_num_threads(),
-        "ms_median": 1e3 * statistics.median(wall), "ms_min": 1e3 * min(wall),
-        "cpu_ms_median": 1e3 * statistics.median(cpu), "peak_rss_mb": rss_mb, "gflop": gflop,
-    }))
+def official_model(folder: Path, weights: Path):
+    """The official VSFormer from a patched checkout, with ``weights`` loaded, in eval mode."""
+    sys.path.insert(0, str(folder))
+    try:
+        from config import Config  # type: ignore[import-not-found]
+        from models.vsformer import VSFormer as OfficialVSFormer  # type: ignore[import-not-found]
+    finally:
+        sys.path.remove(str(folder))
+    net = OfficialVSFormer(Config()).eval()
+    ck = torch.load(weights, map_location="cpu", weights_only=True)
+    sd = ck.get("state_dict", ck)
+    net.load_state_dict({k.removeprefix("module."): v for k, v in sd.items()})
+    return net
 
 
-def _run_worker(args: argparse.Namespace, n: int, path: str) -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-    env["OMP_WAIT_POLICY"] = args.omp_wait.upper()
-    if args.allocator == "tcmalloc":
-        env["LD_PRELOAD"] = TCMALLOC
-    repeats = args.repeats if path == "fast" or n <= 2000 else max(2, args.repeats // 2)
-    cmd = [
-        sys.executable, __file__, "--worker", "--n", str(n), "--path", path, "--variant", args.variant,
-        "--repeats", str(repeats), "--allocator", args.allocator, "--threads", str(args.threads or 0),
-    ]
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    if r.returncode != 0:
-        raise SystemExit(f"worker N={n} {path} failed:\n{r.stderr}")
-    return json.loads(r.stdout.strip().splitlines()[-1])
+def _timed(fn) -> tuple[float, float]:
+    c, w = time.process_time(), time.perf_counter()
+    fn()
+    return time.process_time() - c, time.perf_counter() - w
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--sizes", default="500,1000,2000,4000")
-    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
-    p.add_argument("--repeats", type=int, default=7)
-    p.add_argument("--variant", choices=["default", "light"], default="default")
-    p.add_argument("--allocator", choices=["mallopt", "tcmalloc", "system"], default="mallopt")
-    p.add_argument("--omp-wait", choices=["passive", "active"], default="passive")
-    p.add_argument("--no-reference", action="store_true", help="skip the plain reference path")
-    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    p.add_argument("--n", type=int, help=argparse.SUPPRESS)
-    p.add_argument("--path", choices=["fast", "reference"], help=argparse.SUPPRESS)
-    args = p.parse_args()
-    if args.worker:
-        _worker(args)
-        return
-    if args.allocator == "tcmalloc" and not Path(TCMALLOC).is_file():
-        raise SystemExit(f"{TCMALLOC} not found: apt-get install libtcmalloc-minimal4, or use --allocator mallopt")
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--official", type=Path, default=None, help="patched official checkout (models/, config.py)")
+    ap.add_argument("--weights", type=Path, default=FIXTURE, help="official-format .pth for both models")
+    ap.add_argument("--onnx", type=Path, default=None, help="an exported graph (vsmatch export-onnx)")
+    ap.add_argument("--sizes", default="2000")
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--no-reference", action="store_true", help="skip our plain eager path")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    tune_malloc()
 
-    sizes = [int(s) for s in args.sizes.split(",")]
+    ours = load_official(args.weights).eval()
+    runners: dict[str, object] = {}
+    fp32 = TorchPruner(ours, precision="fp32")
+    bf16 = TorchPruner(ours, precision="bf16")
+    auto = TorchPruner(ours)  # no weights file to look up: auto is fp32 for a ready network
+    official = official_model(args.official, args.weights) if args.official else None
+    if args.onnx is not None:
+        from vsmatch.runtime.onnx_backend import OnnxPruner
+
+        runners["onnx"] = OnnxPruner(str(args.onnx), threads=args.threads)
+    import copy
+
+    plain = None if args.no_reference else copy.deepcopy(ours).set_fast(False)
+
     load = os.getloadavg()[0]
-    cores = os.cpu_count() or 1
-    print(f"VSFormer ({args.variant}) inference, batch 1, float32, eval; allocator {args.allocator}, "
-          f"OMP_WAIT_POLICY={args.omp_wait}; {cores} CPUs, load average {load:.1f} at start")
-    if load > cores:
-        print(f"note: the machine is busy (load {load:.1f} > {cores} CPUs): wall times include waiting; "
-              "the CPU-time column is the steadier figure")
-    header = (f"{'N':>5} {'fast ms (median/min)':>21} {'CPU ms':>7} {'RSS MB':>7} {'GFLOP':>6} {'GFLOP/s':>8}"
-              + ("" if args.no_reference else f" {'reference ms':>13} {'CPU ms':>7} {'RSS MB':>7} {'speed-up':>8} {'(CPU)':>8}"))
-    print(header)
+    print(f"CPU: {cpu_description()}; torch {torch.__version__}, {args.threads} thread(s); "
+          f"load average {load:.1f} at start")
     rows = []
-    for n in sizes:
-        fast = _run_worker(args, n, "fast")
-        row = {
-            "N": n, "threads": fast["threads"], "ms_per_pair": round(fast["ms_median"], 1),
-            "ms_min": round(fast["ms_min"], 1), "cpu_ms_per_pair": round(fast["cpu_ms_median"], 1),
-            "peak_rss_mb": round(fast["peak_rss_mb"], 1), "gflop": round(fast["gflop"], 2),
-            "gflop_per_s": round(fast["gflop"] / (fast["ms_median"] / 1e3), 1),
-            "gflop_per_cpu_s": round(fast["gflop"] / (fast["cpu_ms_median"] / 1e3), 1),
-        }
-        line = (f"{n:>5} {fast['ms_median']:>10.1f} /{fast['ms_min']:>8.1f} {fast['cpu_ms_median']:>8.1f} "
-                f"{fast['peak_rss_mb']:>7.0f} {fast['gflop']:>6.2f} {row['gflop_per_s']:>8.1f}")
-        if not args.no_reference:
-            ref = _run_worker(args, n, "reference")
-            row.update(reference_ms_per_pair=round(ref["ms_median"], 1), reference_cpu_ms_per_pair=round(ref["cpu_ms_median"], 1),
-                       reference_peak_rss_mb=round(ref["peak_rss_mb"], 1),
-                       speedup_vs_reference=round(ref["ms_median"] / fast["ms_median"], 2),
-                       cpu_speedup_vs_reference=round(ref["cpu_ms_median"] / fast["cpu_ms_median"], 2))
-            line += (f" {ref['ms_median']:>13.1f} {ref['cpu_ms_median']:>7.1f} {ref['peak_rss_mb']:>7.0f}"
-                     f" {row['speedup_vs_reference']:>7.2f}x {row['cpu_speedup_vs_reference']:>7.2f}x")
-        print(line, flush=True)
+    for n in (int(s) for s in args.sizes.split(",")):
+        x, i0, i1 = sample_input(n)
+        xt, t0, t1 = torch.from_numpy(x)[:, None], torch.from_numpy(i0), torch.from_numpy(i1)
+        cands = {}
+        if official is not None:
+            y = torch.zeros(1, n)
+            cands["official"] = lambda: official(xt, y, t0[:, None], t1[:, None])
+        if plain is not None:
+            cands["reference"] = lambda: plain(xt, t0, t1)
+        cands["fp32"] = lambda: fp32(x[0], i0[0], i1[0])
+        cands["bf16"] = lambda: bf16(x[0], i0[0], i1[0])
+        if "onnx" in runners:
+            onnx = runners["onnx"]
+            xo = sample_input(n, side_inputs=onnx.side_inputs)[0][0]  # same rows + its side columns
+            cands["onnx"] = lambda: onnx(xo[:, :4], i0[0], i1[0], side=xo[:, 4:] if onnx.side_inputs else None)
+        cpu: dict[str, list[float]] = {k: [] for k in cands}
+        wall: dict[str, list[float]] = {k: [] for k in cands}
+        with torch.inference_mode():
+            for fn in cands.values():
+                fn()  # warm-up: allocator, oneDNN primitives
+            for _ in range(args.repeats):
+                for name, fn in cands.items():
+                    c, w = _timed(fn)
+                    cpu[name].append(c)
+                    wall[name].append(w)
+        agree = kept_agreement(fp32(x[0], i0[0], i1[0]).kept, bf16(x[0], i0[0], i1[0]).kept)
+        row = {"N": n, "cpu_ms": {k: round(1e3 * statistics.median(v), 1) for k, v in cpu.items()},
+               "wall_ms": {k: round(1e3 * statistics.median(v), 1) for k, v in wall.items()},
+               "bf16_kept_agreement": round(agree, 4)}
+        base = row["cpu_ms"].get("official")
+        if base:
+            row["cpu_speedup_vs_official"] = {k: round(base / v, 2) for k, v in row["cpu_ms"].items()
+                                              if k != "official"}
+            row["wall_speedup_vs_official"] = {k: round(row["wall_ms"]["official"] / v, 2)
+                                               for k, v in row["wall_ms"].items() if k != "official"}
+        row["cpu_ratio_vs_fp32"] = {k: round(v / row["cpu_ms"]["fp32"], 2) for k, v in row["cpu_ms"].items()}
         rows.append(row)
-    summary = {
-        "bench": "model_speed", "variant": args.variant, "allocator": args.allocator,
-        "omp_wait_policy": args.omp_wait, "cpus": cores, "load_average_start": round(load, 2),
-        "official_ms_per_pair_n2000": OFFICIAL_MS_N2000, "results": rows,
-    }
-    at2000 = [r for r in rows if r["N"] == 2000]
-    if at2000:
-        summary["speedup_vs_official_n2000"] = round(OFFICIAL_MS_N2000 / at2000[0]["ms_per_pair"], 1)
-        print(f"N = 2000: {at2000[0]['ms_per_pair']:.0f} ms per pair against about {OFFICIAL_MS_N2000:.0f} ms for the "
-              f"official code on this machine: {summary['speedup_vs_official_n2000']:.1f}x")
-    print(json.dumps(summary))
+        print(f"N = {n}: median CPU ms (wall ms) per forward")
+        for k in cands:
+            line = f"  {k:>9}: {row['cpu_ms'][k]:8.1f} ({row['wall_ms'][k]:8.1f})"
+            if base and k != "official":
+                line += f"  {row['cpu_speedup_vs_official'][k]:5.2f}x faster than official (CPU time)"
+            print(line)
+        print(f"  bf16 keeps {100 * agree:.1f} % of the float32 kept set")
+    print(json.dumps({
+        "bench": "model_speed", "cpu": cpu_description(), "threads": args.threads,
+        "load_average_start": round(load, 2), "load_average_end": round(os.getloadavg()[0], 2),
+        "torch": torch.__version__, "weights": str(args.weights), "official": str(args.official or ""),
+        "onnx": str(args.onnx or ""), "auto_precision_for_a_ready_network": auto.precision,
+        "repeats": args.repeats, "rows": rows,
+    }))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -71,6 +71,15 @@ def network_options(command):
     return command
 
 
+def precision_option(command):
+    """--precision: the network's arithmetic (vsmatch.runtime.precision; pair, eval)."""
+    return click.option(
+        "--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True,
+        help="Network arithmetic: fp32, bf16 (bfloat16 matrix products, torch backend), or auto: "
+             "bf16 only where the CPU has AMX/AVX512_BF16 and a passed accuracy check is recorded "
+             "for these weights, else fp32.")(command)
+
+
 def max_size_option(command):
     """--max-size: the longer side SIFT runs at (pair, batch, eval, dataset)."""
     return click.option(
@@ -132,12 +141,13 @@ def load_pose_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 @click.option("--viz", "viz_out", type=click.Path(path_type=Path), default=None,
               help="Write a picture of the matches (inliers green, outliers red).")
 @max_size_option
+@precision_option
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
 def pair(img1: Path, img2: Path, k_file: Path, k2_file: Path | None, method: str | None,
          threshold: float, prob: float, max_iters: int, weights: str, backend: str,
          onnx_file: Path | None, device: str, gt_file: Path | None, json_out: Path | None,
          npz_out: Path | None, viz_out: Path | None, max_size: int, quiet: bool,
-         no_exif: bool = False) -> None:
+         no_exif: bool = False, precision: str = "auto") -> None:
     """Relative pose of IMG2 with respect to IMG1 (x2 = R x1 + t, |t| = 1)."""
     from vsmatch.camera import load_camera, load_cameras
     from vsmatch.geometry import rotation_error_deg, translation_error_deg
@@ -156,7 +166,8 @@ def pair(img1: Path, img2: Path, k_file: Path, k2_file: Path | None, method: str
     gt = load_pose_file(gt_file) if gt_file is not None else None
     est = TwoViewEstimator(method=method, weights=weights, backend=backend, device=device,
                            threshold=threshold, prob=prob, max_iters=max_iters,
-                           onnx=str(onnx_file) if onnx_file else None, max_size=max_size)
+                           onnx=str(onnx_file) if onnx_file else None, max_size=max_size,
+                           precision=precision)
     res = est.estimate(img1, img2, cam0, cam1, use_exif=not no_exif)
     for warning in res.warnings:
         click.echo(f"warning: {warning}", err=True)
@@ -248,12 +259,13 @@ def _print_result(res, errors: dict | None) -> None:
 @click.option("--json", "json_out", type=click.Path(path_type=Path), default=None,
               help="Write the report (summaries and per-pair errors) as JSON.")
 @max_size_option
+@precision_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no table.")
 def eval_cmd(pairs_file: Path, root: Path, methods: str, weights: str, backend: str,
              onnx_file: Path | None, device: str, threshold: float, cameras: Path | None,
              pair_filter: str | None, every: int, max_pairs: int | None, workers: int,
              threads: int, cache_dir: Path | None, json_out: Path | None, max_size: int,
-             quiet: bool, intrinsics: str = "gt") -> None:
+             quiet: bool, intrinsics: str = "gt", precision: str = "auto") -> None:
     """Evaluate methods on a pairs file with ground truth (AUC, mAP, errors, P/R/F, time)."""
     from rich.console import Console
 
@@ -267,6 +279,7 @@ def eval_cmd(pairs_file: Path, root: Path, methods: str, weights: str, backend: 
         onnx=onnx_file, threshold=threshold, cameras=cameras, pair_filter=pair_filter,
         every=every, max_pairs=max_pairs, workers=workers, threads=threads, cache_dir=cache_dir,
         progress=not quiet, console=err_console, max_size=max_size, intrinsics=intrinsics,
+        precision=precision,
     )
     if json_out is not None:
         ev.write_report(report, json_out)

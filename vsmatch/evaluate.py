@@ -201,6 +201,7 @@ class EvalSettings:
     # without --K); 'estimated' always from the pair (EXIF ignored). The GT K still labels the
     # inliers and measures the focal error.
     intrinsics: str = "gt"
+    precision: str = "auto"  # the network's arithmetic (vsmatch.runtime.precision)
 
 
 def _none_if_inf(x: float | None) -> float | None:
@@ -226,7 +227,8 @@ class PairEvaluator:
 
             # Loaded once per process (default_pruner memoises per configuration).
             self.pruner = default_pruner(backend=settings.backend, weights=settings.weights,
-                                         device=settings.device, onnx=settings.onnx)
+                                         device=settings.device, onnx=settings.onnx,
+                                         precision=settings.precision)
 
     def __call__(self, pair: PairInfo) -> dict[str, Any]:
         from vsmatch.camera import Camera
@@ -522,6 +524,7 @@ def build_report(
             "backend": settings.backend if needs_network(settings.methods) else None,
             "onnx": settings.onnx if needs_network(settings.methods) else None,
             "threads": settings.threads if needs_network(settings.methods) else None,
+            "precision": settings.precision if needs_network(settings.methods) else None,
             "threshold_px": settings.threshold,
             "dist": settings.dist,
             "gt_epi_threshold": GT_EPI_THRESHOLD,
@@ -659,6 +662,7 @@ def evaluate_file(
     console=None,
     max_size: int = DEFAULT_MAX_SIZE,
     intrinsics: str = "gt",
+    precision: str = "auto",
 ) -> dict[str, Any]:
     """Everything ``vsmatch eval`` does except printing: read, select, run, summarise."""
     if intrinsics not in INTRINSICS_MODES:
@@ -675,7 +679,7 @@ def evaluate_file(
         max_size=check_max_size(max_size),
         dist=resolve_distortion(pairs_file, root, cameras),
         cache_dir=None if cache_dir is None else str(cache_dir),
-        intrinsics=intrinsics,
+        intrinsics=intrinsics, precision=precision,
     )
     records = run_eval(pairs, root, settings, workers=workers, progress=progress, console=console)
     meta = {

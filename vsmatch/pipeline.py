@@ -211,13 +211,15 @@ _PRUNERS: dict[tuple, Any] = {}
 
 
 def default_pruner(backend: str = "torch", weights: str = "default", device: str = "cpu",
-                   onnx: str | None = None):
-    """One pruner per configuration per process (loading weights is not free)."""
+                   onnx: str | None = None, precision: str = "auto"):
+    """One pruner per configuration per process (loading weights is not free).
+    precision: "auto", "fp32" or "bf16" (``vsmatch.runtime.precision``)."""
     from vsmatch.runtime import get_pruner
 
-    key = (backend, str(weights), device, onnx)
+    key = (backend, str(weights), device, onnx, precision)
     if key not in _PRUNERS:
-        _PRUNERS[key] = get_pruner(backend=backend, weights=weights, device=device, onnx=onnx)
+        _PRUNERS[key] = get_pruner(backend=backend, weights=weights, device=device, onnx=onnx,
+                                   precision=precision)
     return _PRUNERS[key]
 
 
@@ -440,8 +442,10 @@ class TwoViewEstimator:
         cache: FeatureCache | None = None,
         pruner: Any = None,
         max_size: int = DEFAULT_MAX_SIZE,
+        precision: str = "auto",
     ) -> None:
         parse_method(method)
+        self.precision = precision  # the network's arithmetic (vsmatch.runtime.precision)
         self.method = str(method).strip().lower()
         self.weights, self.backend, self.device, self.onnx = weights, backend, device, onnx
         self.threshold, self.prob, self.max_iters = float(threshold), float(prob), int(max_iters)
@@ -455,7 +459,8 @@ class TwoViewEstimator:
     def pruner(self):
         """The network backend, loaded on first use (only vsformer methods need it)."""
         if self._pruner is None:
-            self._pruner = default_pruner(self.backend, self.weights, self.device, self.onnx)
+            self._pruner = default_pruner(self.backend, self.weights, self.device, self.onnx,
+                                          self.precision)
         return self._pruner
 
     def features(self, img: Any, timings: dict[str, float] | None = None) -> ImageFeatures:

@@ -37,7 +37,22 @@ __all__ = [
     "instance_norm",
     "length_similarity",
     "attention",
+    "full_precision",
 ]
+
+
+def full_precision(fn, *tensors: Tensor):
+    """``fn(*tensors)`` outside any autocast region, with bfloat16/float16 inputs cast up to float32.
+
+    The reduced-precision path (``vsmatch.runtime.precision``) runs the network body under
+    ``torch.autocast``; what decides something discrete (the kNN graph, the pruning scores, the
+    eight-point weights) goes through here so it is computed in float32 (float64 stays float64).
+    """
+    ups = [t.float() if t.dtype in (torch.bfloat16, torch.float16) else t for t in tensors]
+    if not torch.is_autocast_enabled(ups[0].device.type):
+        return fn(*ups)
+    with torch.autocast(ups[0].device.type, enabled=False):
+        return fn(*ups)
 
 
 class FastModule(nn.Module):

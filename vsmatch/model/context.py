@@ -19,7 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .blocks import BatchNorm, FastModule, LinearBN, PointCN, ResBlock, TransformerLayer, instance_norm
+from .blocks import (BatchNorm, FastModule, LinearBN, PointCN, ResBlock, TransformerLayer, full_precision,
+                     instance_norm)
 
 __all__ = [
     "knn_indices",
@@ -158,7 +159,8 @@ class InlierPredictor(FastModule):
         self.head = nn.Linear(channels, 2)
 
     def forward(self, f: Tensor) -> Tensor:
-        return self.head(self.block(f))
+        # The head in float32 under autocast: channel 1 is the eight-point log-weight.
+        return full_precision(self.head, self.block(f))
 
 
 def keep_count(n: int, ratio: float) -> int:
@@ -213,14 +215,15 @@ class ContextFormer(FastModule):
         if knn is None:
             # Discrete decision: no gradient flows through the kNN selection.
             with torch.no_grad():
-                knn = knn_indices(f.detach(), self.k)
+                knn = full_precision(lambda t: knn_indices(t, self.k), f.detach())
         out = self.aggregator(self.gab(f, knn))  # (B, n, C)
         for blk in self.encoder:
             out = blk(out)
-        w0 = self.local_head(out).squeeze(-1)
+        # Both logit heads in float32 (full_precision): w1 decides the pruning.
+        w0 = full_precision(self.local_head, out).squeeze(-1)
         glob = self.transformer(out, pts=x[..., :4])
         out = self.fuse(torch.cat([out, glob], dim=-1))
-        w1 = self.global_head(out).squeeze(-1)
+        w1 = full_precision(self.global_head, out).squeeze(-1)
         if keep is None:
             # Official: full descending torch.sort, first n // 2; topk(sorted) is the same
             # selection and order whenever the scores have no ties.

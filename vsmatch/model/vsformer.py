@@ -31,7 +31,7 @@ from torch import Tensor, nn
 
 from ..errors import TooFewMatchesError, WeightsError
 from ..geometry import symmetric_epipolar_distance, weighted_eight_point
-from .blocks import FastModule, LinearBN, ResBlock
+from .blocks import FastModule, LinearBN, ResBlock, full_precision
 from .context import ContextFormer, gather_points
 from .fusion import VSFusion, VSFusionLight
 from ..side import check_side_inputs
@@ -241,9 +241,11 @@ class VSFormer(FastModule):
         idx2_orig = torch.gather(idx1, 1, idx2)
         x2 = gather_points(x1, idx2)  # (B, N2, 4)
         w2 = r2["w2"]  # (B, 2, N2)
-        e_hat = weighted_eight_point(x2, w2, solver=self.eigen_solver)
+        # The eight-point solve and y_hat never run under autocast (full_precision).
+        e_hat = full_precision(lambda a, b: weighted_eight_point(a, b, solver=self.eigen_solver), x2, w2)
         with torch.no_grad():
-            y_hat = symmetric_epipolar_distance(x[..., :2], x[..., 2:], e_hat.detach())
+            y_hat = full_precision(lambda a, e: symmetric_epipolar_distance(a[..., :2], a[..., 2:], e),
+                                   x, e_hat.detach())
 
         out: dict[str, Any] = {
             "logits": [r1["w0"], r1["w1"], r2["w0"], r2["w1"], w2[:, 0]],

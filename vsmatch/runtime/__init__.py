@@ -68,20 +68,27 @@ def _load(module: str, name: str):
 
 
 def get_pruner(backend: str = "torch", weights: str = "default", device: str = "cpu",
-               onnx: str | None = None) -> Pruner:
+               onnx: str | None = None, precision: str = "auto") -> Pruner:
     """A ready pruner.
 
-    backend "torch": ``TorchPruner(weights, device)`` with weights "default" (the shipped
-    file) or a path. backend "onnx": ``OnnxPruner(path)`` with path = ``onnx``, or
-    ``weights`` when that names a ``.onnx`` file.
+    backend "torch": ``TorchPruner(weights, device, precision=precision)`` with weights
+    "default" (the shipped file) or a path (precision: ``vsmatch.runtime.precision``).
+    backend "onnx": ``OnnxPruner(path)`` with path = ``onnx``, or ``weights`` when that names a
+    ``.onnx`` file; it runs the float32 graph ("auto" and "fp32"; "bf16" is refused).
     """
+    from vsmatch.runtime.precision import PRECISIONS
+
+    if precision not in PRECISIONS:
+        raise VsmatchError(f"unknown precision {precision!r}; choose from {', '.join(PRECISIONS)}")
     if backend not in BACKENDS:
         raise VsmatchError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
     if device not in DEVICES:
         raise VsmatchError(f"unknown device {device!r}; choose from {', '.join(DEVICES)}")
     if backend == "torch":
         cls = _load("vsmatch.runtime.torch_backend", "TorchPruner")
-        return cls(weights=weights, device=device)
+        return cls(weights=weights, device=device, precision=precision)
+    if precision == "bf16":
+        raise VsmatchError("--precision bf16 is for the torch backend; the ONNX graph runs in float32")
     path = onnx if onnx is not None else (weights if str(weights).endswith(".onnx") else None)
     if path is None:
         raise WeightsError("the onnx backend needs an ONNX file: pass --onnx FILE")

@@ -6,8 +6,9 @@ import torch
 
 from vsmatch.errors import VsmatchError
 from vsmatch.geometry import symmetric_epipolar_distance
-from vsmatch.model import VSFormer, load
+from vsmatch.model import DEFAULT_WEIGHTS, VSFormer, load
 from vsmatch.runtime import PrunerOutput, with_side
+from vsmatch.runtime.precision import autocast_context, resolve_precision
 
 __all__ = ["TorchPruner", "scores_from_output", "tune_malloc"]
 
@@ -66,14 +67,19 @@ class TorchPruner:
     """``TorchPruner(weights="default", device="cpu")(xn (N,4), img0 (3,120,160), img1)``.
 
     weights: "default", a ``.safetensors`` / official ``.pth`` path, or a ready VSFormer.
-    The network runs in float32, eval mode, under ``torch.inference_mode``.  ``E`` is the
+    The network runs in eval mode under ``torch.inference_mode``, in float32 or (``precision``)
+    with bfloat16 matrix products.  ``E`` is the
     network's e_hat as a 3x3 float64 matrix; ``epi`` is recomputed in float64 from it for all N
     inputs (the official ``y_hat`` up to float32 rounding).  ``malloc_tuning`` applies
     :func:`tune_malloc` (about 2x faster on CPU; the process keeps its peak heap).
+    ``precision``: "auto" (default), "fp32" or "bf16" (``vsmatch.runtime.precision``); the
+    chosen one is ``self.precision``, the reason ``self.precision_reason``.  A ready VSFormer
+    has no weights file to look up, so "auto" gives float32 for it.
     """
 
     def __init__(
-        self, weights: str | VSFormer = "default", device: str = "cpu", malloc_tuning: bool = True
+        self, weights: str | VSFormer = "default", device: str = "cpu", malloc_tuning: bool = True,
+        precision: str = "auto",
     ) -> None:
         if malloc_tuning:
             tune_malloc()
@@ -83,6 +89,10 @@ class TorchPruner:
         net = weights if isinstance(weights, VSFormer) else load(weights, device=self.device)
         self.net = net.to(self.device).float().eval()
         self.side_inputs: tuple[str, ...] = self.net.config.side_inputs
+        weights_file = None if isinstance(weights, VSFormer) else (
+            DEFAULT_WEIGHTS if str(weights) == "default" else weights)
+        choice = resolve_precision(precision, weights_file, self.device.type)
+        self.precision, self.precision_reason = choice.precision, choice.reason
 
     def __call__(self, xn: np.ndarray, img0: np.ndarray, img1: np.ndarray,
                  side: np.ndarray | None = None) -> PrunerOutput:
@@ -94,7 +104,7 @@ class TorchPruner:
         x = torch.from_numpy(np.ascontiguousarray(xs)).to(self.device).view(1, 1, n, xs.shape[1])
         i0 = torch.as_tensor(np.asarray(img0, np.float32), device=self.device)[None]
         i1 = torch.as_tensor(np.asarray(img1, np.float32), device=self.device)[None]
-        with torch.inference_mode():
+        with torch.inference_mode(), autocast_context(self.precision, self.device.type):
             out = self.net(x, i0, i1)
         scores, kept = scores_from_output(out, n)
         e = out["e_hat"][0].detach().cpu().double()
