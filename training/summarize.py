@@ -22,9 +22,16 @@ EXTRA = ("strecha_full",)
 
 
 def collect(dirs: list[Path]) -> tuple[dict[str, dict[str, dict]], dict[str, int]]:
-    """{method: {source: summary}} and {source: pairs} from the reports in ``dirs``."""
+    """{method: {source: summary}} and {source: pairs} from the reports in ``dirs``; a method
+    found in several folders (the same method, other weights) gets the folder name appended."""
     table: dict[str, dict[str, dict]] = {}
     pairs: dict[str, int] = {}
+    seen: dict[str, set[Path]] = {}
+    for d in dirs:
+        for f in d.glob("*.json"):
+            if f.stem in HELD_OUT + EXTRA:
+                for m in load_report(f)["methods"]:
+                    seen.setdefault(m, set()).add(d)
     for d in dirs:
         for src in HELD_OUT + EXTRA:
             f = d / f"{src}.json"
@@ -33,7 +40,8 @@ def collect(dirs: list[Path]) -> tuple[dict[str, dict[str, dict]], dict[str, int
             rep = load_report(f)
             pairs[src] = rep["num_pairs"]
             for m, s in rep["methods"].items():
-                table.setdefault(m, {})[src] = s
+                name = m if len(seen[m]) == 1 else f"{m} ({d.name})"
+                table.setdefault(name, {})[src] = s
     return table, pairs
 
 
@@ -51,7 +59,8 @@ def main(argv: list[str]) -> int:
         mean = sum(held) / len(held) if len(held) == len(HELD_OUT) else float("nan")
         times = [per[s]["time_per_pair"] for s in srcs if s in per and per[s].get("time_per_pair") is not None]
         t = sum(times) / len(times) if times else float("nan")
-        rows.append([f"`{m}`"] + cells + [f"{100 * mean:.1f}", f"{t:.3f}"])
+        label = f"`{m}`" if " (" not in m else f"`{m.split(' (')[0]}` ({m.split(' (', 1)[1]}"
+        rows.append([label] + cells + [f"{100 * mean:.1f}", f"{t:.3f}"])
         summary[m] = {"per_source": {s: per[s] for s in srcs if s in per}, "mean_auc5": mean, "s_per_pair": t}
     if markdown:
         print("| " + " | ".join(head) + " |")
