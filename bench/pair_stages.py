@@ -1,23 +1,30 @@
-"""Time each stage of the pair flow on a real Strecha pair; compare NN matchers.
+"""Time each stage of `vsmatch pair` on a real Strecha pair (CPU and wall time); compare NN matchers.
 
-    python bench/pair_stages.py [--data ../shared/data] [--pair 0] [--repeat 5] [--method magsac]
+    python bench/pair_stages.py [--data ../shared/data] [--pair 0] [--repeat 5]
+                                [--method vsformer+poselib] [--threads 2] [--precision auto]
 
-Stages: read, SIFT, model-image resize, NN matching, normalisation, robust estimation and
-pose recovery (median of --repeat runs each, same process). For the NN matching our exact
-matcher (``features.match_nn``: float32 BLAS distance matrix, argmin, second minimum, mutual
-check) is compared with ``cv2.BFMatcher(NORM_L2).knnMatch(k=2)`` + a reverse NN pass for the
-mutual flag, on the same descriptors; the two must agree on every nearest neighbour.
+Stages, each the median of --repeat runs in this process, in process CPU time (all threads;
+the steadier figure on a loaded machine) and wall time: load (import torch, the pruner; once,
+measured first), read, SIFT, model-image resize, NN matching, normalisation, the network at the
+pair's N, the robust stage on the kept matches and pose recovery.  ``whole pair`` is
+``TwoViewEstimator.estimate`` end to end (fresh feature cache, the model already loaded), which
+is what ``vsmatch pair`` spends after loading.  For the NN matching our exact matcher
+(``features.match_nn``: float32 BLAS distance matrix, argmin, second minimum, mutual check) is
+compared with ``cv2.BFMatcher(NORM_L2).knnMatch(k=2)`` + a reverse NN pass for the mutual flag,
+on the same descriptors; the two must agree on every nearest neighbour.
 Ends by printing one JSON line.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
 from pathlib import Path
 
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as vsmatch/__init__.py, before torch loads
 import cv2
 import numpy as np
 
@@ -31,12 +38,14 @@ from vsmatch.geometry import pose_error_deg, pose_from_essential  # noqa: E402
 
 
 def timed(fn, repeat: int):
-    out, times = None, []
+    """fn's last result, median wall seconds and median CPU seconds over ``repeat`` calls."""
+    out, wall, cpu = None, [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         out = fn()
-        times.append(time.perf_counter() - t0)
-    return out, statistics.median(times)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return out, statistics.median(wall), statistics.median(cpu)
 
 
 def bf_match(d0: np.ndarray, d1: np.ndarray):
@@ -54,8 +63,26 @@ def main() -> None:
     ap.add_argument("--data", default=str(REPO.parent / "shared" / "data"))
     ap.add_argument("--pair", type=int, default=0, help="line of strecha/pairs_gt.txt (0-based)")
     ap.add_argument("--repeat", type=int, default=5)
-    ap.add_argument("--method", default="magsac", choices=robust.METHODS)
+    ap.add_argument("--method", default="vsformer+poselib")
+    ap.add_argument("--threads", type=int, default=2, help="torch and OpenCV threads")
+    ap.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"])
     args = ap.parse_args()
+
+    # Load first, before anything imports torch: what every `vsmatch pair` call pays.
+    c0, t0 = time.process_time(), time.perf_counter()
+    import torch
+
+    load = {"import_torch": (time.perf_counter() - t0, time.process_time() - c0)}
+    from vsmatch.pipeline import TwoViewEstimator, parse_method
+    from vsmatch.runtime.torch_backend import TorchPruner
+    from vsmatch.side import side_array
+
+    c0, t0 = time.process_time(), time.perf_counter()
+    pruner = TorchPruner("default", precision=args.precision)
+    load["pruner"] = (time.perf_counter() - t0, time.process_time() - c0)
+    torch.set_num_threads(args.threads)
+    cv2.setNumThreads(args.threads)
+    rob = parse_method(args.method)[1] if "+" in args.method else None
 
     folder = Path(args.data) / "strecha"
     lines = [ln for ln in (folder / "pairs_gt.txt").read_text().splitlines()
@@ -66,49 +93,83 @@ def main() -> None:
     T = v[18:34].reshape(4, 4)
     p0, p1 = folder / tok[0], folder / tok[1]
 
-    t: dict[str, float] = {}
-    img0, t["read"] = timed(lambda: F.load_image(p0), args.repeat)
+    wall: dict[str, float] = {}
+    cpu: dict[str, float] = {}
+
+    def stage(name, fn):
+        out, wall[name], cpu[name] = timed(fn, args.repeat)
+        return out
+
+    img0 = stage("read", lambda: F.load_image(p0))
     img1 = F.load_image(p1)
-    f0, t["sift"] = timed(lambda: F.detect(img0), args.repeat)
+    f0 = stage("sift", lambda: F.detect(img0))
     f1 = F.detect(img1)
-    _, t["resize"] = timed(lambda: F.model_image(img0), args.repeat)
-    m, t["match"] = timed(lambda: F.match_nn(f0, f1), args.repeat)
-    (nn_bf, ratio_bf, mutual_bf), t_bf = timed(lambda: bf_match(f0.descriptors, f1.descriptors),
-                                               args.repeat)
-    _, t_knn = timed(lambda: cv2.BFMatcher(cv2.NORM_L2).knnMatch(f0.descriptors, f1.descriptors,
-                                                                 k=2), args.repeat)
+    mi0 = stage("resize", lambda: F.model_image(img0))
+    mi1 = F.model_image(img1)
+    m = stage("match", lambda: F.match_nn(f0, f1))
+    (nn_bf, ratio_bf, mutual_bf), t_bf, c_bf = timed(lambda: bf_match(f0.descriptors, f1.descriptors),
+                                                     args.repeat)
     a = f0.keypoints[m.matches[:, 0]].astype(np.float64)
     b = f1.keypoints[m.matches[:, 1]].astype(np.float64)
-    (x0, x1), t["normalize"] = timed(lambda: (normalize_points(a, cam0), normalize_points(b, cam1)),
-                                     args.repeat)
-    (E, mask), t["robust"] = timed(
-        lambda: robust.estimate_essential(a, b, cam0, cam1, args.method), args.repeat)
-    (R, tt, _), t["pose"] = timed(lambda: pose_from_essential(E, x0, x1, mask=mask), args.repeat)
-    # SIFT and the robust step run for both images / once per pair: report per pair.
-    per_pair = {"read": 2 * t["read"], "sift": 2 * t["sift"], "resize": 2 * t["resize"],
-                "match": t["match"], "normalize": t["normalize"], "robust": t["robust"],
-                "pose": t["pose"]}
-    per_pair["total"] = sum(per_pair.values())
+    x0, x1 = stage("normalize", lambda: (normalize_points(a, cam0), normalize_points(b, cam1)))
+    xn = np.concatenate([x0, x1], axis=1).astype(np.float32)
+    side = side_array(pruner.side_inputs, m.ratios, m.mutual, len(xn))
+    with torch.inference_mode():
+        pruner(xn, mi0, mi1, side=side)  # warm-up
+    out = stage("network", lambda: pruner(xn, mi0, mi1, side=side))
+    idx = np.sort(out.kept)
+    if rob is not None:
+        E, mask_k = stage("robust", lambda: robust.estimate_essential(a[idx], b[idx], cam0, cam1, rob))
+        mask = np.zeros(len(a), bool)
+        mask[idx[mask_k]] = True
+    else:
+        E, mask = out.E, out.epi < (1.0 / robust.mean_focal(cam0, cam1)) ** 2
+    (R, tt, _) = stage("pose", lambda: pose_from_essential(E, x0, x1, mask=mask))
+
+    def whole():
+        est = TwoViewEstimator(method=args.method, pruner=pruner)  # fresh feature cache
+        return est.estimate(str(p0), str(p1), cam0.K, cam1.K)
+
+    res = stage("whole pair", whole)
+    # SIFT, read and resize run once per image: report per pair.
+    per_pair = {k: (2 if k in ("read", "sift", "resize") else 1) for k in wall}
+    rows = {k: {"wall_s": round(per_pair[k] * wall[k], 4), "cpu_s": round(per_pair[k] * cpu[k], 4)}
+            for k in wall}
+    rows["load"] = {"wall_s": round(sum(w for w, _ in load.values()), 3),
+                    "cpu_s": round(sum(c for _, c in load.values()), 3),
+                    **{f"{k}_cpu_s": round(c, 3) for k, (_, c) in load.items()}}
+    parts = [k for k in rows if k not in ("whole pair", "load")]
+    network_cpu = rows["network"]["cpu_s"]
+    rest_cpu = sum(rows[k]["cpu_s"] for k in parts if k not in ("network", "read", "sift", "match"))
+    print(f"{'stage':>11} {'CPU s':>8} {'wall s':>8}   (per pair; {args.threads} threads; load average "
+          f"{os.getloadavg()[0]:.1f})")
+    for k, r in rows.items():
+        print(f"{k:>11} {r['cpu_s']:>8.4f} {r['wall_s']:>8.4f}")
     result = {
         "bench": "pair_stages",
         "pair": f"{tok[0]} {tok[1]}",
         "image_size": [int(img0.shape[1]), int(img0.shape[0])],
         "num_keypoints": [len(f0), len(f1)],
         "method": args.method,
-        "num_inliers": int(mask.sum()),
-        "pose_error_deg": round(pose_error_deg(R, tt, T[:3, :3], T[:3, 3]), 4),
-        "seconds_per_pair": {k: round(x, 5) for k, x in per_pair.items()},
-        "nn_ours_s": round(t["match"], 5),
+        "precision": pruner.precision, "precision_reason": pruner.precision_reason,
+        "num_inliers": int(res.num_inliers),
+        "pose_error_deg": round(pose_error_deg(res.R, res.t, T[:3, :3], T[:3, 3]), 4),
+        "stages": rows,
+        "resize_normalize_robust_pose_cpu_s": round(rest_cpu, 4),
+        "network_cpu_s": network_cpu,
+        "nn_ours_s": round(wall["match"], 5),
         "nn_bfmatcher_s": round(t_bf, 5),
-        "nn_bfmatcher_knn_only_s": round(t_knn, 5),
-        "nn_speedup_vs_bfmatcher": round(t_bf / t["match"], 2),
+        "nn_speedup_vs_bfmatcher": round(t_bf / wall["match"], 2),
         "nn_identical": bool(np.array_equal(nn_bf, m.matches[:, 1])),
         "mutual_identical": bool(np.array_equal(mutual_bf, m.mutual)),
         "ratio_max_abs_diff": float(np.abs(ratio_bf - m.ratios).max()),
-        "repeat": args.repeat,
-        "cv2": cv2.__version__,
-        "threads": cv2.getNumThreads(),
+        "repeat": args.repeat, "threads": args.threads,
+        "load_average": round(os.getloadavg()[0], 2),
+        "cv2": cv2.__version__, "torch": torch.__version__,
     }
+    from vsmatch.runtime.precision import cpu_description
+
+    result["cpu"] = cpu_description()
     print(json.dumps(result))
 
 

@@ -293,8 +293,13 @@ def config_from_metadata(meta: dict[str, str], path: Path | str = "") -> VSForme
 def build_from_state_dict(
     tensors: dict[str, Tensor], config: VSFormerConfig, path: Path | str = ""
 ) -> VSFormer:
-    """VSFormer(config) with ``tensors`` loaded strictly; WeightsError names any mismatch."""
-    net = VSFormer(config)
+    """VSFormer(config) with ``tensors`` loaded strictly; WeightsError names any mismatch.
+
+    The modules are built on the meta device and the loaded tensors assigned into them: no
+    random initialisation that the weights would overwrite (a third of the load time).
+    """
+    with torch.device("meta"):
+        net = VSFormer(config)
     own = net.state_dict()
     missing = [k for k in own if k not in tensors]
     unexpected = [k for k in tensors if k not in own]
@@ -310,7 +315,8 @@ def build_from_state_dict(
             raise WeightsError(
                 f"weights {path}: {k} has shape {tuple(tensors[k].shape)}, expected {tuple(v.shape)}"
             )
-    net.load_state_dict({k: tensors[k].to(v.dtype) for k, v in own.items()}, strict=True)
+    net.load_state_dict({k: tensors[k].to(v.dtype).contiguous() for k, v in own.items()}, strict=True,
+                        assign=True)
     return net
 
 
