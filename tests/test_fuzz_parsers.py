@@ -37,8 +37,10 @@ def _report_counts():
     print(f"\nfuzz inputs tried: {dict(TRIED)}; total {total}")
 
 
-def fuzz_settings(n: int):
-    return settings(max_examples=n, deadline=DEADLINE_MS, derandomize=False,
+def fuzz_settings(n: int, derandomize: bool = True):
+    """The default run is derandomized (the same inputs every run: a failure is reproducible,
+    never a random red); the long run draws new inputs each time."""
+    return settings(max_examples=n, deadline=DEADLINE_MS, derandomize=derandomize,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                            HealthCheck.function_scoped_fixture])
 
@@ -178,7 +180,8 @@ def _intrinsics_roundtrip(params) -> None:
             cam, _ = load_cameras(p)
         finally:
             p.unlink()
-        assert np.allclose(cam.K, K, rtol=1e-9, atol=1e-9 * max(1.0, abs(cx), abs(cy))), name
+        # exact up to float rounding relative to the matrix's scale (RQ for the projections)
+        assert np.allclose(cam.K, K, rtol=1e-9, atol=1e-9 * max(1.0, fx, fy, abs(cx), abs(cy))), name
         if dist is not None and name not in ("colmap", "kitti"):
             assert np.allclose(cam.dist, dist), name
 
@@ -329,6 +332,25 @@ def test_image_with_huge_dimensions_is_a_one_line_error() -> None:
         p.unlink()
 
 
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="cv2.imread spends 7-20 s on this 1 KB PNG (a chunk "
+                   "length flipped to 6.4 MB), found by the long fuzz run; the fix belongs in "
+                   "vsmatch/features.py (check PNG chunk lengths / decode with a size guard)")
+def test_png_with_a_corrupt_chunk_length_is_refused_quickly() -> None:
+    import time
+
+    png = bytearray(_PNG)
+    png[33] = 98  # IDAT length 0x00000277 -> 0x00620277
+    p = _tmpfile(bytes(png), ".png")
+    try:
+        t0 = time.perf_counter()
+        with pytest.raises(VsmatchError):
+            load_image(p)
+        assert time.perf_counter() - t0 < 2.0
+    finally:
+        p.unlink()
+
+
 def test_exif_of_a_huge_image_is_no_exif_not_an_error() -> None:
     # Pillow's decompression-bomb guard refuses to open it; that only means "no EXIF".
     p = _tmpfile(_huge_png(), ".png")
@@ -342,35 +364,35 @@ def test_exif_of_a_huge_image_is_no_exif_not_an_error() -> None:
 
 
 @pytest.mark.slow
-@fuzz_settings(FUZZ_EXAMPLES_SLOW)
+@fuzz_settings(FUZZ_EXAMPLES_SLOW, derandomize=False)
 @given(st.data())
 def test_fuzz_long_intrinsics(data) -> None:
     _intrinsics_random(data)
 
 
 @pytest.mark.slow
-@fuzz_settings(FUZZ_EXAMPLES_SLOW)
+@fuzz_settings(FUZZ_EXAMPLES_SLOW, derandomize=False)
 @given(cameras)
 def test_fuzz_long_valid_intrinsics(params) -> None:
     _intrinsics_roundtrip(params)
 
 
 @pytest.mark.slow
-@fuzz_settings(FUZZ_EXAMPLES_SLOW)
+@fuzz_settings(FUZZ_EXAMPLES_SLOW, derandomize=False)
 @given(st.data())
 def test_fuzz_long_pairs(data) -> None:
     _pairs_file(data)
 
 
 @pytest.mark.slow
-@fuzz_settings(FUZZ_EXAMPLES_SLOW)
+@fuzz_settings(FUZZ_EXAMPLES_SLOW, derandomize=False)
 @given(st.data())
 def test_fuzz_long_exif(data) -> None:
     _exif_block(data)
 
 
 @pytest.mark.slow
-@fuzz_settings(FUZZ_EXAMPLES_SLOW)
+@fuzz_settings(FUZZ_EXAMPLES_SLOW, derandomize=False)
 @given(st.data())
 def test_fuzz_long_images(data) -> None:
     _image(data)

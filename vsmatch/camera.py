@@ -240,7 +240,8 @@ def _camera_from_projection(P: np.ndarray, where: str) -> Camera:
     # RQ is unique up to the signs of K's columns: make the diagonal positive, then K[2,2] = 1.
     K = K @ np.diag(np.sign(np.diag(K)))
     K = K / K[2, 2]
-    K[np.abs(K) < 1e-12 * np.abs(K).max()] = 0.0
+    if abs(K[0, 1]) < 1e-12 * K[0, 0]:
+        K[0, 1] = 0.0  # rounding noise of the decomposition, not a skew
     K[1, 0] = K[2, 0] = K[2, 1] = 0.0
     K[2, 2] = 1.0
     try:
@@ -627,7 +628,10 @@ def _parse_image_table(lines: list[str], where: str) -> dict[str, Camera]:
         toks = line.split()
         if len(toks) < 7:
             raise IntrinsicsError(f"{where}: expected 'name width height fx fy cx cy', got {line!r}")
-        w, h, fx, fy, cx, cy = _numbers(" ".join(toks[1:7]), where)
+        nums = _numbers(" ".join(toks[1:7]), where)
+        if len(nums) != 6:  # "1,5" is two numbers to _numbers: not this format
+            raise IntrinsicsError(f"{where}: expected 'name width height fx fy cx cy', got {line!r}")
+        w, h, fx, fy, cx, cy = nums
         try:
             cams[toks[0]] = Camera(make_K(fx, fy, cx, cy), None, int(w), int(h))
         except IntrinsicsError as exc:

@@ -43,6 +43,9 @@ EXIF_FOCAL_RANGE = (0.25, 20.0)
 # degenerate input), not a lens: 0.3 ≈ 11 mm, 6 ≈ 216 mm (35 mm equivalent).
 ESTIMATED_FOCAL_RANGE = (0.3, 6.0)
 DIAGONAL_35MM = math.hypot(36.0, 24.0)  # 43.27 mm
+# Relative uncertainty assumed for FocalLength x FocalPlaneXResolution (the focal length is
+# written to 0.1 mm or so, the focal-plane resolution is often rounded by the maker).
+EXIF_FOCAL_PLANE_TOLERANCE = 0.02
 # EXIF FocalPlaneResolutionUnit -> millimetres per unit (2 = inch, the default; 3 = cm; 4 = mm;
 # 5 = micrometre).
 _UNIT_MM = {1: 25.4, 2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}
@@ -165,20 +168,22 @@ def read_exif(path: str | os.PathLike) -> ExifInfo | None:
     )
 
 
-def exif_focal_px(info: ExifInfo) -> tuple[tuple[float, float] | None, str | None]:
-    """(fx, fy) in pixels of the stored image (before orientation), or (None, why not).
+def exif_focal_px(info: ExifInfo) -> tuple[tuple[float, float] | None, str | None, float]:
+    """((fx, fy) in pixels of the stored image (before orientation) or None, why not, tolerance).
 
     FocalLengthIn35mmFilm first (it does not depend on the pixel count), else FocalLength with
     the focal-plane resolution. ``why`` is None when the EXIF simply has no focal length.
+    tolerance: the relative uncertainty the tag carries: half a millimetre of the whole-mm
+    35 mm equivalent (0.5 / f35), else EXIF_FOCAL_PLANE_TOLERANCE.
     """
     w, h = info.stored_size
     if w <= 0 or h <= 0:
-        return None, "image has no pixels"
+        return None, "image has no pixels", 0.0
     lo, hi = EXIF_FOCAL_RANGE
     if info.focal_35mm is not None:
         f = info.focal_35mm * math.hypot(w, h) / DIAGONAL_35MM
         if lo <= f / max(w, h) <= hi:
-            return (f, f), None
+            return (f, f), None, 0.5 / info.focal_35mm
         bad = f"FocalLengthIn35mmFilm={info.focal_35mm:g} mm"
     else:
         bad = None
@@ -193,14 +198,14 @@ def exif_focal_px(info: ExifInfo) -> tuple[tuple[float, float] | None, str | Non
             fx *= w / info.pixel_x_dimension
             fy *= w / info.pixel_x_dimension
         if lo <= fx / max(w, h) <= hi and lo <= fy / max(w, h) <= hi and 0.5 < fx / fy < 2:
-            return (fx, fy), None
+            return (fx, fy), None, EXIF_FOCAL_PLANE_TOLERANCE
         bad = (bad + ", " if bad else "") + (
             f"FocalLength={info.focal_mm:g} mm with FocalPlaneXResolution="
             f"{info.focal_plane_xres:g}/{unit_mm:g} mm")
     if bad is not None:
         return None, (f"EXIF focal length is implausible ({bad} gives a focal length outside "
-                      f"{lo:g}-{hi:g} x max(w, h)); ignored")
-    return None, None
+                      f"{lo:g}-{hi:g} x max(w, h)); ignored"), 0.0
+    return None, None, 0.0
 
 
 def exif_intrinsics(
@@ -222,7 +227,7 @@ def exif_intrinsics(
     w, h = int(image_size[0]), int(image_size[1])
     if (w, h) not in ((sw, sh), (sh, sw)):
         return None, (f"{path}: EXIF is for a {sw}x{sh} image, the image is {w}x{h}; ignored"), info
-    focal, why = exif_focal_px(info)
+    focal, why, _ = exif_focal_px(info)
     if focal is None:
         return None, (f"{path}: {why}" if why else None), info
     fx, fy = focal
@@ -496,6 +501,9 @@ class CameraGuess:
     camera_id: str | None = None
     warning: str | None = None
     image_size: tuple[int, int] | None = None  # (w, h); default: the camera's width/height
+    # EXIF focal lengths are rounded (whole mm of the 35 mm equivalent): the pair may refine
+    # the focal length within this relative interval (0: fixed).
+    focal_tolerance: float = 0.0
 
     @property
     def size(self) -> tuple[int, int]:
@@ -516,16 +524,20 @@ def guess_camera(image, image_size: tuple[int, int], use_exif: bool = True) -> C
         cam, warning, info = exif_intrinsics(image, size)
         camera_id = info.camera_id if info is not None else None
         if cam is not None:
-            return CameraGuess(cam, "exif", camera_id)
+            return CameraGuess(cam, "exif", camera_id, None, size, exif_focal_px(info)[2])
         return CameraGuess(prior_camera(size), "prior", camera_id, warning)
     return CameraGuess(prior_camera(size), "prior")
 
 
 def same_camera(g0: CameraGuess, g1: CameraGuess) -> bool:
-    """Both images need a focal length and look like one camera: same size, same EXIF camera
-    (or neither has one). Then one focal length is estimated for both."""
-    return (g0.source == "prior" and g1.source == "prior" and g0.size == g1.size
-            and g0.camera_id == g1.camera_id)
+    """Both images look like one camera, so one focal length is estimated for both: both
+    without a focal length, same size and same EXIF camera (or neither has one); or both from
+    EXIF with the same camera, size and K."""
+    if g0.size != g1.size or g0.camera_id != g1.camera_id or g0.source != g1.source:
+        return False
+    if g0.source == "prior":
+        return True
+    return g0.source == "exif" and np.array_equal(g0.camera.K, g1.camera.K)
 
 
 def jpeg_with_exif(jpeg: bytes, focal_35mm: int | None = None, make: str | None = None,

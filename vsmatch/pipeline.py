@@ -353,6 +353,15 @@ def estimate_from_matches(
     )
 
 
+def _as_centred(pts_px: np.ndarray, cam: Camera, size: tuple[int, int]) -> np.ndarray:
+    """(N, 2) pixels of ``cam`` -> the same rays in a distortion-free camera with cam's mean focal
+    length and the principal point at the image centre."""
+    from vsmatch.camera import denormalize_points
+    from vsmatch.intrinsics import centred_camera
+
+    return denormalize_points(normalize_points(pts_px, cam), centred_camera(cam.mean_focal, size))
+
+
 def estimate_with_guesses(
     kpts0: np.ndarray,
     kpts1: np.ndarray,
@@ -375,6 +384,9 @@ def estimate_with_guesses(
     estimated on the matches the robust stage saw (:func:`intrinsics.estimate_focals`, one
     focal when ``intrinsics.same_camera``), and the calibrated estimation runs again with it.
     When it is not recoverable the prior stays, with a warning in ``PoseResult.warnings``.
+    When no image needs a prior, EXIF focal lengths (rounded to whole millimetres of the 35 mm
+    equivalent) are refined the same way but kept within their rounding interval
+    (``CameraGuess.focal_tolerance``); their source stays ``exif``.
     """
     from vsmatch.intrinsics import centred_camera, estimate_focals, same_camera
 
@@ -384,33 +396,54 @@ def estimate_with_guesses(
     res = estimate_from_matches(kpts0, kpts1, matches, guess0.camera, guess1.camera, **kw)
     warnings = [w for w in (guess0.warning, guess1.warning) if w]
     sources = [guess0.source, guess1.source]
-    if "prior" in sources:
+    guesses = (guess0, guess1)
+    free = [s == "prior" for s in sources]
+    # EXIF focal lengths are rounded: without a prior in the pair, the pair refines them within
+    # their rounding interval (a focal length is never moved outside what EXIF says).
+    bounded = [not any(free) and g.source == "exif" and g.focal_tolerance > 0 for g in guesses]
+    unknown = [f or b for f, b in zip(free, bounded)]
+    if any(unknown):
         prefix, _ = parse_method(method)
         sel = res.candidates if prefix and res.candidates is not None else res.inliers
         mi = res.matches[sel]
         p0 = np.asarray(kpts0, np.float64).reshape(-1, 2)[mi[:, 0]]
         p1 = np.asarray(kpts1, np.float64).reshape(-1, 2)[mi[:, 1]]
-        known = [None if s == "prior" else g.camera.mean_focal
-                 for s, g in zip(sources, (guess0, guess1))]
+        known = [None if u else g.camera.mean_focal for u, g in zip(unknown, guesses)]
+        # A known camera enters the solver as an ideal centred one with its mean focal length
+        # (its points undistorted and re-projected), which is what estimate_focals assumes.
+        if known[0] is not None:
+            p0 = _as_centred(p0, guess0.camera, guess0.size)
+        if known[1] is not None:
+            p1 = _as_centred(p1, guess1.camera, guess1.size)
         with _Timer(timings, "focal"):
             est = estimate_focals(p0, p1, guess0.size, guess1.size, known[0], known[1],
-                                  shared=same_camera(guess0, guess1), threshold=threshold)
+                                  shared=all(unknown) and same_camera(guess0, guess1),
+                                  threshold=threshold)
         if est.ok:
             cams = [guess0.camera, guess1.camera]
             for i, f in enumerate((est.focal0, est.focal1)):
-                if f is not None:
-                    cams[i] = centred_camera(f, (guess0, guess1)[i].size)
+                if f is None:
+                    continue
+                g = guesses[i]
+                if bounded[i]:
+                    f0 = g.camera.mean_focal
+                    f = float(np.clip(f, f0 * (1 - g.focal_tolerance), f0 * (1 + g.focal_tolerance)))
+                    cams[i] = centred_camera(f, g.size)
+                else:
+                    cams[i] = centred_camera(f, g.size)
                     sources[i] = "estimated"
             try:
                 res = estimate_from_matches(kpts0, kpts1, matches, cams[0], cams[1], **kw)
             except EstimationError as exc:
                 sources = [guess0.source, guess1.source]
-                warnings.append(f"the estimated focal length gave no pose ({exc}); using the prior")
-        else:
+                warnings.append(f"the estimated focal length gave no pose ({exc}); using "
+                                + ("the prior" if any(free) else "EXIF as it is"))
+        elif any(free):
             which = " and ".join(f"image {i}" for i, s in enumerate(sources) if s == "prior")
             warnings.append(
                 f"focal length of {which} not recoverable from this pair: {est.reason}; using "
                 "the prior 1.2 x max(w, h) (pass --K for a reliable pose)")
+        # (EXIF that the pair cannot refine stays as it is: nothing to warn about)
     res.K0_source, res.K1_source = sources
     res.warnings = warnings
     return res
