@@ -30,8 +30,10 @@ import distributed  # noqa: F401 - Dask is in the test extra: a missing install 
 
 PAIRING = ("--pairing", "sequential:1")  # 6 frames: 5 pairs
 NUM_PAIRS = 5
-# The test's client and the drivers give up on a lost scheduler after this, not after 30 s.
-FAST_TIMEOUTS = {"DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT": "3s"}
+# The test's client and the drivers give up on a lost scheduler after this, not after 30 s;
+# a task is given up (KilledWorker) after killing 2 workers, not 4.
+FAST_TIMEOUTS = {"DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT": "3s",
+                 "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "1"}
 
 
 def _env() -> dict[str, str]:
@@ -162,6 +164,23 @@ def test_killed_driver_resumes(frames, cluster: Cluster, tmp_path: Path) -> None
     assert summary(out) == summary(frames[2])
 
 
+def test_task_that_kills_every_worker_is_recorded_as_lost(cluster: Cluster) -> None:
+    """A task whose worker dies every time it runs it (here: os._exit) ends as ``on_lost``,
+    and batch records such a pair as failed without a file, so that a rerun retries it."""
+    from vsmatch.batch import BatchPair
+    from vsmatch.batch.run import _lost_pair
+    from vsmatch.parallel import DaskPool, DaskTarget
+
+    with DaskPool(DaskTarget(scheduler_file=str(cluster.scheduler_file))) as pool:
+        got = list(pool.imap_unordered(os._exit, [3], on_lost=lambda item, why: (item, why)))
+    assert len(got) == 1 and got[0][0] == 3, got
+    assert got[0][1].startswith("lost: every Dask worker that ran it died"), got
+    _, rec = _lost_pair(("pair", BatchPair(4, "a.png", "b.png", "a_b")), got[0][1])
+    assert rec["status"] == "failed" and rec["result"] is None and rec["pair"] == 4
+    with cluster.client() as c:
+        c.wait_for_workers(2, timeout=120)  # their nannies restarted the killed workers
+
+
 def test_killed_worker_loses_nothing(frames, cluster: Cluster, tmp_path: Path) -> None:
     """A worker killed (its whole process group: nanny and worker) while it runs a pair: the
     scheduler reruns its tasks on the other worker and every pair is as in the local run."""
@@ -169,6 +188,7 @@ def test_killed_worker_loses_nothing(frames, cluster: Cluster, tmp_path: Path) -
     proc = start_driver("batch", *batch_args(frames, out, cluster))
     try:
         with cluster.client() as c:
+            c.wait_for_workers(2, timeout=120)
             by_group = {os.getpgid(pid): addr for addr, pid in c.run(os.getpid).items()}
             victim = None
             t_end = time.monotonic() + 300

@@ -27,6 +27,7 @@ workers is handed to ``on_lost``; a scheduler that goes away raises ``ClusterErr
 """
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import os
 import pickle
@@ -35,7 +36,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, CancelledError, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from functools import partial
 from dataclasses import dataclass
@@ -382,27 +383,25 @@ class DaskPool:
             submit_more()
             for fut in done_iter:
                 chunk = in_flight.pop(fut)
-                if fut.status == "finished":
-                    ok, value = fut.result()
-                    if not ok:
-                        raise value
-                    yield from value
-                elif fut.status == "error":
-                    exc = fut.exception()
-                    if not isinstance(exc, KilledWorker):
-                        fut.result()  # the task's own exception, as the local pool raises it
+                if fut.status == "cancelled":  # the client lost its scheduler, gave up its futures
+                    raise self._lost_scheduler()
+                try:
+                    ok, value = fut.result()  # a task's own exception is raised here, as locally
+                except KilledWorker as exc:
                     reason = (f"lost: every Dask worker that ran it died (a crash or out of "
                               f"memory?); rerun to retry ({one_line(exc)})")
                     if on_lost is None:
-                        raise ClusterError(reason)
+                        raise ClusterError(reason) from None
                     yield from (on_lost(item, reason) for item in chunk)
-                else:  # cancelled: the client lost its scheduler and gave up on its futures
-                    raise self._lost_scheduler()
+                else:
+                    if not ok:
+                        raise value
+                    yield from value
                 submit_more()
-        except (OSError, TimeoutError) as exc:
+        except (CancelledError, asyncio.CancelledError, OSError, TimeoutError):
             if self.client is not None and self.client.status != "running":
                 raise self._lost_scheduler() from None
-            raise exc
+            raise
         finally:
             if in_flight and self.client is not None and self.client.status == "running":
                 with contextlib.suppress(Exception):
