@@ -37,7 +37,6 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads (vsmatch/__init__.py)
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from vsmatch.export import sample_input  # noqa: E402
