@@ -404,7 +404,15 @@ def estimate_with_guesses(
     unknown = [f or b for f, b in zip(free, bounded)]
     if any(unknown):
         prefix, _ = parse_method(method)
-        sel = res.candidates if prefix and res.candidates is not None else res.inliers
+        if prefix and res.candidates is not None:
+            sel = res.candidates  # the network's kept set, the ratio test's survivors
+        else:
+            # A classic method on all NN matches: its inliers under the prior K are biased
+            # towards that K (8.8 % median focal error on strecha against 3.4 % from the ratio
+            # test's survivors, docs/intrinsics.md), so the focal comes from the survivors.
+            sel = np.asarray(matches.ratios, np.float64).reshape(-1) < LOWE_RATIO
+            if sel.sum() < 2 * MIN_MATCHES:
+                sel = res.inliers
         mi = res.matches[sel]
         p0 = np.asarray(kpts0, np.float64).reshape(-1, 2)[mi[:, 0]]
         p1 = np.asarray(kpts1, np.float64).reshape(-1, 2)[mi[:, 1]]
