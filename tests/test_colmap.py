@@ -215,6 +215,24 @@ def test_mapper_that_registers_nothing_returns_no_model(small_model, tmp_path):
     assert list((tmp_path / "sparse").iterdir()) == []
 
 
+def test_mapper_that_registers_nothing_is_one_line_with_a_summary(small_model, tmp_path):
+    """--min-inliers above every pair's count: exit 3, one line, summary.json says why."""
+    import shutil
+
+    out = tmp_path / "rec"
+    shutil.copytree(small_model["out"] / "batch", out / "batch")  # resumed: no recomputation
+    r = run_cli("reconstruct", small_model["images"], "--out", out, "--K", small_model["K"],
+                "--method", FAST, "--min-inliers", "100000", "-q")
+    assert r.returncode == 3, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "registered no images" in lines[0], r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["num_registered"] == 0 and summary["pairs"]["resumed"] == 15
+    assert summary["left_out"]["0000.jpg"] == "not registered by the mapper"
+    assert summary["settings"]["min_inliers"] == 100000
+    assert list((out / "sparse").iterdir()) == []
+
+
 def test_model_as_cameras(small_model, tmp_path, shared_data):
     """A sparse model's intrinsics as --cameras: camera_table_from_model, and reconstruct
     given the model folder (3 images)."""

@@ -493,12 +493,13 @@ def batch_cmd(source: Path, out_dir: Path, pairs_file: Path | None, root: Path |
         out.print(render_summary(report))
         out.print(f"results in {out_dir / 'pairs'}, summary in {out_dir / 'summary.csv'}")
     if colmap_db is not None:
-        from vsmatch.colmap import export_database
+        from vsmatch.colmap import MIN_NUM_INLIERS, export_database
 
         db, _ = export_database(out_dir, colmap_db)
         if not quiet:
             Console().print(f"COLMAP database {db.path}: {db.num_images} images, {db.num_cameras} "
-                            f"camera(s), {db.num_pairs} pairs ({db.num_verified} with 15+ inliers)")
+                            f"camera(s), {db.num_pairs} pairs ({db.num_verified} with {MIN_NUM_INLIERS}+ "
+                            "inliers)")
     if report.num_failed:
         raise PartialFailure(f"{report.num_failed} of {len(report.records)} pairs failed; "
                              f"reasons in {out_dir / 'summary.csv'}")
@@ -581,14 +582,18 @@ def weights_cmd(ctx: click.Context, args: tuple[str, ...]) -> None:
 @network_options
 @click.option("--mapper", type=click.Choice(["incremental", "global"]), default="incremental",
               show_default=True, help="pycolmap's incremental mapper, or its global one (GLOMAP).")
+@click.option("--min-inliers", default=100, show_default=True, type=int,
+              help="Pairs with fewer inlier matches stay out of the mapper's view graph (COLMAP's "
+                   "min_num_matches, 15 in COLMAP): keeps out the confident but wrong poses of "
+                   "pairs that see alike structure (docs/colmap.md).")
 @click.option("--workers", default=1, show_default=True, type=int,
               help="Processes running pairs in parallel; also the mapper's threads.")
 @max_size_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no table.")
 def reconstruct_cmd(images: Path, out_dir: Path, k_file: Path | None, cameras: Path | None,
                     pairing: str | None, method: str | None, threshold: float, weights: str,
-                    backend: str, onnx_file: Path | None, device: str, mapper: str, workers: int,
-                    max_size: int, quiet: bool) -> None:
+                    backend: str, onnx_file: Path | None, device: str, mapper: str,
+                    min_inliers: int, workers: int, max_size: int, quiet: bool) -> None:
     """A COLMAP sparse model of a folder of photos, with vsmatch's pairs as its matches.
 
     Runs `vsmatch batch` into OUT/batch (resumable), writes OUT/database.db (COLMAP's
@@ -603,7 +608,8 @@ def reconstruct_cmd(images: Path, out_dir: Path, k_file: Path | None, cameras: P
                              onnx=str(onnx_file) if onnx_file else None, threshold=threshold,
                              max_size=max_size)
     rep = reconstruct(images, out_dir, k_file=k_file, cameras=cameras, pairing=pairing,
-                      settings=settings, workers=workers, mapper=mapper, progress=not quiet,
+                      settings=settings, workers=workers, mapper=mapper, min_inliers=min_inliers,
+                      progress=not quiet,
                       console=Console(stderr=True))
     if not quiet:
         out = Console()

@@ -49,9 +49,13 @@ from vsmatch.errors import EstimationError, InputError, IntrinsicsError
 
 SUMMARY_VERSION = 1
 MAPPERS = ("incremental", "global")
-# Fewer inliers than this and COLMAP's correspondence graph ignores the pair anyway
-# (IncrementalPipelineOptions.min_num_matches' default).
-MIN_NUM_INLIERS = 15
+# Pairs with fewer inliers stay out of the mapper's view graph (its min_num_matches; COLMAP's
+# own default is 15). vsmatch returns a confident pose even for pairs that see different but
+# alike walls (33-209 inliers on castle-P19's symmetric courtyard, against a median of 259 for
+# the true pairs); at 15 they put five castle images on a mirror solution. 100 measured:
+# castle-P19 rot. error median/max 2.06/177 -> 0.31/1.55 deg, dino (24) 1.21/169 -> 0.27/0.60,
+# every image registered in both (docs/colmap.md).
+MIN_NUM_INLIERS = 100
 
 
 # ============================================================================ reading batch output
@@ -221,7 +225,8 @@ def _remove_stale(folder: Path, prefix: str) -> None:
             p.unlink(missing_ok=True)
 
 
-def write_database(export: BatchExport, db_path: str | Path, *, calibrated: bool = True) -> DatabaseStats:
+def write_database(export: BatchExport, db_path: str | Path, *, calibrated: bool = True,
+                   min_inliers: int = MIN_NUM_INLIERS) -> DatabaseStats:
     """The COLMAP database of ``export`` at ``db_path`` (replaced atomically).
 
     calibrated=True: the intrinsics are known (``has_prior_focal_length``), two-view
@@ -243,7 +248,7 @@ def write_database(export: BatchExport, db_path: str | Path, *, calibrated: bool
     try:
         db = pycolmap.Database.open(str(tmp))
         try:
-            stats = _fill_database(db, export, calibrated, pycolmap)
+            stats = _fill_database(db, export, calibrated, min_inliers, pycolmap)
         finally:
             db.close()
         os.replace(tmp, db_path)
@@ -255,7 +260,8 @@ def write_database(export: BatchExport, db_path: str | Path, *, calibrated: bool
     return stats
 
 
-def _fill_database(db, export: BatchExport, calibrated: bool, pycolmap) -> DatabaseStats:
+def _fill_database(db, export: BatchExport, calibrated: bool, min_inliers: int,
+                   pycolmap) -> DatabaseStats:
     cam_ids: dict[tuple, int] = {}
     image_ids: dict[str, int] = {}
     colmap_K: dict[str, np.ndarray] = {}
@@ -298,7 +304,7 @@ def _fill_database(db, export: BatchExport, calibrated: bool, pycolmap) -> Datab
             tvg.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
             tvg.F = fundamental_from_essential(p.E, colmap_K[p.name0], colmap_K[p.name1])
         db.write_two_view_geometry(i0, i1, tvg)  # pycolmap swaps/inverts when i0 > i1
-        verified += p.num_inliers >= MIN_NUM_INLIERS
+        verified += p.num_inliers >= min_inliers
         inliers_total += p.num_inliers
     return DatabaseStats(Path(), len(cam_ids), len(image_ids), len(export.pairs), int(verified),
                          int(inliers_total), calibrated)
@@ -370,18 +376,22 @@ def model_stats(index: int, path: Path, rec) -> ModelStats:
 def _quiet_colmap() -> None:
     import pycolmap
 
-    # COLMAP logs every step through glog on stderr; keep warnings and errors.
-    pycolmap.logging.minloglevel = 1
+    # COLMAP logs every step through glog on stderr (and Ceres warns about every failed
+    # LM step, which is routine, and logs "no model" as an error that vsmatch reports itself
+    # in one line): keep only fatal messages.
+    pycolmap.logging.minloglevel = 3
 
 
 def run_mapper(db_path: str | Path, image_dir: str | Path, sparse_dir: str | Path, *,
                mapper: str = "incremental", refine_intrinsics: bool = False,
-               num_threads: int = 1, seed: int = 0, verbose: bool = False) -> list[ModelStats]:
+               min_inliers: int = MIN_NUM_INLIERS, num_threads: int = 1, seed: int = 0,
+               verbose: bool = False) -> list[ModelStats]:
     """pycolmap's mapper on ``db_path`` -> ``sparse_dir/N/`` (binary), largest model first.
 
     The models are made in a temporary folder next to ``sparse_dir`` and renamed over it,
     so a killed run leaves the previous models (or none), never half of them.
-    refine_intrinsics=False keeps known intrinsics fixed in bundle adjustment.
+    refine_intrinsics=False keeps known intrinsics fixed in bundle adjustment. Pairs with
+    fewer than ``min_inliers`` inlier matches are left out of the mapper's view graph.
     """
     import pycolmap
 
@@ -399,14 +409,14 @@ def run_mapper(db_path: str | Path, image_dir: str | Path, sparse_dir: str | Pat
             opts.ba_refine_focal_length = refine_intrinsics
             opts.ba_refine_principal_point = False
             opts.ba_refine_extra_params = refine_intrinsics
-            opts.min_num_matches = MIN_NUM_INLIERS
+            opts.min_num_matches = min_inliers
             opts.num_threads = num_threads
             opts.random_seed = seed
             opts.extract_colors = True
             recs = pycolmap.incremental_mapping(str(db_path), str(image_dir), str(tmp), opts)
         else:
             opts = pycolmap.GlobalPipelineOptions()
-            opts.min_num_matches = MIN_NUM_INLIERS
+            opts.min_num_matches = min_inliers
             opts.num_threads = num_threads
             opts.random_seed = seed
             m = opts.mapper
@@ -665,7 +675,8 @@ def default_pairing(num_images: int) -> str:
 def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | None = None,
                 cameras: str | Path | None = None, pairing: str | None = None,
                 settings=None, workers: int = 1, mapper: str = "incremental",
-                intrinsics_estimated: bool = False, progress: bool = False,
+                min_inliers: int = MIN_NUM_INLIERS, intrinsics_estimated: bool = False,
+                progress: bool = False,
                 console=None) -> ReconstructReport:
     """Folder of photos -> DIR/batch (vsmatch batch), DIR/database.db, DIR/sparse/N, summary.
 
@@ -706,11 +717,15 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
     for n in names:
         if n not in export.images and n not in export.left_out:
             export.left_out[n] = "in no pair"
-    db = write_database(export, out / "database.db", calibrated=not intrinsics_estimated)
+    if min_inliers < 1:
+        raise InputError(f"--min-inliers must be >= 1, got {min_inliers}")
+    db = write_database(export, out / "database.db", calibrated=not intrinsics_estimated,
+                        min_inliers=min_inliers)
     timings["database"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     models = run_mapper(db.path, images, out / "sparse", mapper=mapper,
-                        refine_intrinsics=intrinsics_estimated, num_threads=workers)
+                        refine_intrinsics=intrinsics_estimated, min_inliers=min_inliers,
+                        num_threads=workers)
     timings["mapping"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_all
     left = dict(export.left_out)
@@ -720,12 +735,12 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
             where = next((m.index for m in models if n in m.registered), None)
             left[n] = ("not registered by the mapper" if where is None
                        else f"registered only in the smaller model sparse/{where}")
-    s = report_settings(report, pairing, mapper)
+    s = {**report_settings(report, pairing, mapper), "min_inliers": min_inliers}
     rep = ReconstructReport(out, len(names), report, db, models, left, timings, mapper, s)
     write_summary(rep)
     if not models:
         raise EstimationError(f"the mapper registered no images ({db.num_verified} of "
-                              f"{db.num_pairs} pairs have {MIN_NUM_INLIERS}+ inliers); "
+                              f"{db.num_pairs} pairs have {min_inliers}+ inliers); "
                               f"see {out / 'summary.json'}")
     return rep
 
