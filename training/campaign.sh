@@ -6,7 +6,7 @@
 #   sh training/campaign.sh            # start or resume
 cd "$(dirname "$0")/.." || exit 1
 export OMP_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE
-DATA=${CAMPAIGN_DATA:-cache/strecha_train.h5*2,cache/kitti_train.h5*2,cache/middlebury_dino_train.h5*2,cache/fox_pseudo_gt_train.h5}
+DATA=${CAMPAIGN_DATA:-cache/synth_hard_train.h5,cache/strecha_train.h5*2,cache/kitti_train.h5*2,cache/middlebury_dino_train.h5*2,cache/fox_pseudo_gt_train.h5}
 exec vsmatch train \
   --data "$DATA" \
   --val cache/strecha_val.h5,cache/kitti_val.h5,cache/middlebury_dino_val.h5 \

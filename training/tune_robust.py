@@ -1,6 +1,6 @@
 """Tune the robust stage after the pruning on the held-out split (never on test scenes).
 
-    python training/tune_robust.py [--weights W] [--max-size 1600] [--json OUT.json]
+    python training/tune_robust.py [--weights W] [--max-size 2048] [--json OUT.json]
 
 Runs the network once per held-out pair (strecha entry-P10, KITTI frames >= 34, dino views
 >= 0034: the validation side of vsmatch/data/split.py) and then PoseLib's LO-RANSAC on several
@@ -60,7 +60,7 @@ def selections(scores: np.ndarray, kept: np.ndarray, ratios: np.ndarray) -> dict
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--weights", default="default")
-    ap.add_argument("--max-size", type=int, default=1600)
+    ap.add_argument("--max-size", type=int, default=2048)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     import torch

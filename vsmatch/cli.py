@@ -84,7 +84,7 @@ def max_size_option(command):
     """--max-size: the longer side SIFT runs at (pair, batch, eval, dataset)."""
     return click.option(
         # = features.DEFAULT_MAX_SIZE (a test pins it), spelled out to keep the CLI import light
-        "--max-size", default=1600, show_default=True, type=click.IntRange(min=0),
+        "--max-size", default=2048, show_default=True, type=click.IntRange(min=0),
         help="Shrink an image whose longer side exceeds PX (cv2.INTER_AREA) before SIFT; "
              "keypoints and K stay in the original pixels. 0: full size.")(command)
 

@@ -32,9 +32,11 @@ from vsmatch.errors import ImageError
 SIFT_NUM_FEATURES = 2000
 SIFT_CONTRAST_THRESHOLD = 1e-5
 MODEL_IMAGE_SIZE = (160, 120)  # (width, height), the official visual input size
-# Longer image side SIFT runs at (0: the full image). Chosen on entry-P10 at 3072x2048
-# (docs/evaluation.md): the full-size photo lost matches and accuracy against its half-size copy.
-DEFAULT_MAX_SIZE = 1600
+# Longer image side SIFT runs at (0: the full image). Measured on strecha_full (entry-P10 at
+# 3072x2048, docs/evaluation.md): at 2048 every method scored at least as well as on the
+# half-size copy, 1600 did not for the default method; 2048 is also above every training image
+# (fox, 1920), so the held-out split is unchanged, and it bounds SIFT's cost on big photos.
+DEFAULT_MAX_SIZE = 2048
 # Bump when anything that changes cached results changes (detector, image policy, resize).
 _CACHE_VERSION = 1
 
