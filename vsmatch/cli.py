@@ -139,15 +139,17 @@ def load_pose_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 @click.option("--npz", "npz_out", type=click.Path(path_type=Path), default=None,
               help="Write the result as .npz.")
 @click.option("--viz", "viz_out", type=click.Path(path_type=Path), default=None,
-              help="Write a picture of the matches (inliers green, outliers red).")
+              help="Write a picture of the inlier matches, coloured by the network's confidence "
+                   "(blue low, red high), with a legend.")
+@click.option("--viz-outliers", is_flag=True, help="Also draw the outliers (faint red) in --viz.")
 @max_size_option
 @precision_option
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
 def pair(img1: Path, img2: Path, k_file: Path, k2_file: Path | None, method: str | None,
          threshold: float, prob: float, max_iters: int, weights: str, backend: str,
          onnx_file: Path | None, device: str, gt_file: Path | None, json_out: Path | None,
-         npz_out: Path | None, viz_out: Path | None, max_size: int, quiet: bool,
-         no_exif: bool = False, precision: str = "auto") -> None:
+         npz_out: Path | None, viz_out: Path | None, viz_outliers: bool, max_size: int,
+         quiet: bool, no_exif: bool = False, precision: str = "auto") -> None:
     """Relative pose of IMG2 with respect to IMG1 (x2 = R x1 + t, |t| = 1)."""
     from vsmatch.camera import load_camera, load_cameras
     from vsmatch.geometry import rotation_error_deg, translation_error_deg
@@ -190,11 +192,16 @@ def pair(img1: Path, img2: Path, k_file: Path, k2_file: Path | None, method: str
             _write_npz(npz_out, arrays)
     if viz_out is not None:
         from vsmatch.features import load_image
-        from vsmatch.viz import draw_matches, save_image
+        from vsmatch.pipeline import is_vsformer
+        from vsmatch.viz import draw_matches, legend, save_image
 
-        label = f"{res.method}: {res.num_inliers} inliers / {res.num_matches} matches"
+        scores = res.scores if is_vsformer(res.method) else None
+        max_lines = 150  # a readable picture; the legend says how many are drawn
         canvas = draw_matches(load_image(img1), load_image(img2), res.keypoints0,
-                              res.keypoints1, res.matches, res.inliers, text=label)
+                              res.keypoints1, res.matches, res.inliers, max_lines=max_lines,
+                              scores=scores, show_outliers=viz_outliers,
+                              text=legend(res.method, res.num_inliers, res.num_matches, errors,
+                                          shown=min(max_lines, res.num_inliers)))
         save_image(viz_out, canvas)
     if not quiet:
         _print_result(res, errors)
@@ -380,6 +387,11 @@ def dataset_build_shared(data_root: Path, out_dir: Path, cache_dir: Path | None,
 @click.option("--val", default="", help="Comma-separated validation caches (AUC@5 picks the best).")
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path))
 @click.option("--resume", is_flag=True, help="Continue from OUT/state.pt (exactly).")
+@click.option("--resume-from", default=None, type=click.Path(path_type=Path),
+              help="When OUT has no state.pt: continue from a compact snapshot (OUT/snapshot.safetensors "
+                   "of a run: weights + step), with fresh Adam moments and --lr-warmup steps of warm-up.")
+@click.option("--lr-warmup", default=100, show_default=True, type=int,
+              help="Linear learning-rate warm-up after --resume-from.")
 @click.option("--steps", default=1000, show_default=True, type=int, help="Total optimiser steps.")
 @click.option("--batch", default=4, show_default=True, type=int, help="Pairs per step per process.")
 @click.option("--num-points", default=None, type=int, help="Subsample each pair to at most N.")
@@ -409,7 +421,7 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
               val_every: int, val_pairs: int, save_every: int, seed: int, device: str,
               max_minutes: float | None, threads: int | None, variant: str,
               image_root: str | None, side_inputs: str, init_weights: str | None,
-              select: str) -> None:
+              select: str, resume_from: Path | None, lr_warmup: int) -> None:
     """Train VSFormer (single process, or under torchrun for DDP)."""
     from rich.console import Console
 
@@ -422,9 +434,10 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
         save_every=save_every, seed=seed, device=device, max_minutes=max_minutes,
         threads=threads, variant=variant, image_root=image_root,
         side_inputs=[n.strip() for n in side_inputs.split(",") if n.strip()], init=init_weights,
-        select=select,
+        select=select, lr_warmup=lr_warmup,
     )
-    summary = train(cfg, resume=resume, console=Console(stderr=True))
+    summary = train(cfg, resume=resume, console=Console(stderr=True),
+                    resume_from=None if resume_from is None else str(resume_from))
     click.echo(json.dumps(summary))
 
 
@@ -551,18 +564,6 @@ def export_onnx_cmd(weights: str, out_file: Path, opset: int, check_sizes: str, 
     console.print(t)
     console.print("replayed: PyTorch rerun with the graph's kNN and pruning decisions; every "
                   "decision was within float32 margins of PyTorch's own. check passed.")
-
-
-@main.command("weights", add_help_option=False,
-              context_settings={"ignore_unknown_options": True, "allow_interspersed_args": False})
-@click.argument("args", nargs=-1, type=click.UNPROCESSED)
-@click.pass_context
-def weights_cmd(ctx: click.Context, args: tuple[str, ...]) -> None:
-    """Convert / inspect / verify VSFormer weights (= python -m weights_tools ...; see --help)."""
-    from weights_tools.__main__ import main as weights_main
-
-    ctx.exit(weights_main(list(args)))
-
 
 
 @main.command("reconstruct")
