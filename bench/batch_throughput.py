@@ -1,7 +1,8 @@
-"""Batch throughput: pairs per second with 1 and 2 workers, and what feature reuse saves.
+"""Batch throughput: pairs per second with 1 and 2 workers, on Dask, and what feature reuse saves.
 
     python bench/batch_throughput.py [--images 16] [--window 3] [--method magsac]
-                                     [--source DIR] [--K FILE] [--keep DIR]
+                                     [--source DIR] [--K FILE] [--keep DIR] [--no-dask]
+                                     [--rounds 3]
 
 On a sequential folder (default: the first ``--images`` KITTI frames of ../shared/data, full
 size, pairing sequential:W):
@@ -10,7 +11,14 @@ size, pairing sequential:W):
    nothing (both images of every pair described again, as separate ``vsmatch pair`` calls do)
    against one that describes each image once (what batch does); the results must agree;
 2. ``run_batch`` end to end (features, estimates, result files, summary) into fresh output
-   folders with --workers 1 and --workers 2; the summaries must agree.
+   folders with --workers 1 and --workers 2; the summaries must agree;
+3. the same on a Dask cluster on this machine with as many processes (a scheduler and 2
+   one-thread workers started with Dask's own commands on 127.0.0.1, stopped by process group),
+   alternated ``--rounds`` times with --workers 2 (each a fresh output folder, each Dask run on
+   freshly started workers, as the local pool starts its own): the ratio of
+   their pairs/s is the scheduling overhead; the overhead per task is measured
+   on tasks that do nothing (the round trip driver -> scheduler -> worker -> driver, 2 in
+   flight per worker as the batch keeps them). The summaries must agree with the local run's.
 
 Prints one line per measurement and ends with one JSON line. Wall times on a shared machine
 are noisy: compare figures from the same run only.
@@ -19,7 +27,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
+import signal
+import subprocess
 import sys
 import tempfile
 import time
@@ -52,7 +63,63 @@ def loop(folder: Path, pairs: list[tuple[str, str]], K, method: str, keep: int
     return time.perf_counter() - t0, cache.misses, rots
 
 
+def start_cluster(folder: Path, workers: int) -> tuple[list[subprocess.Popen], Path]:
+    """A Dask scheduler and ``workers`` one-thread workers on 127.0.0.1, each in its own
+    process group; returns the processes and the scheduler file."""
+    folder.mkdir(parents=True, exist_ok=True)
+    sched_file = folder / "scheduler.json"
+    env = dict(os.environ, OMP_NUM_THREADS="1",
+               PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+
+    def start(*args: str) -> subprocess.Popen:
+        # A process group of its own (stopped by os.killpg) but this process's session: Linux
+        # shares the CPU fairly between sessions (autogroup), so workers in sessions of their
+        # own would get more of a busy machine than the local pool's processes, which live in
+        # this session, and the comparison would not be fair.
+        group = {"process_group": 0} if sys.version_info >= (3, 11) else {"preexec_fn": os.setpgrp}
+        return subprocess.Popen([sys.executable, "-m", "dask", *args], env=env, cwd=str(folder),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, **group)
+
+    procs = [start("scheduler", "--host", "127.0.0.1", "--port", "0", "--scheduler-file",
+                   str(sched_file), "--no-dashboard")]
+    while not sched_file.is_file():
+        time.sleep(0.05)
+    procs += [start("worker", "--scheduler-file", str(sched_file), "--host", "127.0.0.1",
+                    "--nthreads", "1", "--nworkers", "1", "--no-dashboard")
+              for _ in range(workers)]
+    from distributed import Client
+
+    with Client(scheduler_file=str(sched_file), set_as_default=False) as c:
+        c.wait_for_workers(workers, timeout=120)
+    return procs, sched_file
+
+
+def stop_cluster(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
+        try:
+            os.killpg(p.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        p.wait()
+
+
+def task_overhead_ms(sched_file: Path, tasks: int = 200) -> float:
+    """Wall ms per task of tasks that do nothing, through the batch's own DaskPool."""
+    from vsmatch.parallel import DaskPool, DaskTarget
+
+    with DaskPool(DaskTarget(scheduler_file=str(sched_file))) as pool:
+        list(pool.imap_unordered(abs, range(20)))  # warm-up: connections, imports
+        t0 = time.perf_counter()
+        n = sum(1 for _ in pool.imap_unordered(abs, range(tasks)))
+        return 1000 * (time.perf_counter() - t0) / n
+
+
+def _exit_on_sigterm(signum, frame) -> None:
+    raise SystemExit(128 + signum)  # so that the finally blocks stop the cluster
+
+
 def main() -> None:
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--images", type=int, default=16)
     ap.add_argument("--window", type=int, default=3)
@@ -61,6 +128,9 @@ def main() -> None:
     ap.add_argument("--K", dest="k_file", type=Path, default=None,
                     help="intrinsics of --source (default: KITTI's)")
     ap.add_argument("--keep", type=Path, default=None, help="keep the outputs in this folder")
+    ap.add_argument("--no-dask", action="store_true", help="skip the Dask cluster")
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="alternated (--workers 2, --dask) runs for the Dask overhead")
     a = ap.parse_args()
 
     work = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="vsmatch-batch-bench-"))
@@ -105,6 +175,8 @@ def main() -> None:
         same = summaries[1] == summaries[2]
         print(f"--workers 2 / --workers 1: {rates[2] / rates[1]:.2f}x; summaries "
               f"{'identical' if same else 'DIFFER'}", flush=True)
+        dask = None if a.no_dask else bench_dask(work, folder, k_file, pairing, a.method,
+                                                 summaries[2], a.rounds)
         print(json.dumps({
             "bench": "batch_throughput", "images": len(names), "pairs": len(pairs),
             "pairing": pairing, "method": a.method,
@@ -114,10 +186,56 @@ def main() -> None:
                               "saved_s": round(saved, 3), "saved_fraction": round(saved / t_no, 3),
                               "descriptions_per_pair": n_no, "descriptions_once": n_re},
             "workers_agree": same,
+            "dask": dask,
         }))
     finally:
         if not a.keep:
             shutil.rmtree(work, ignore_errors=True)
+
+
+def bench_dask(work: Path, folder: Path, k_file: Path, pairing: str, method: str,
+               local_summary: list, rounds: int) -> dict:
+    """The batch on a 2-worker Dask cluster of this machine against --workers 2, alternated
+    ``rounds`` times (a shared machine's load drifts: each round's two runs are neighbours)."""
+    settings = None if method == "magsac" else _settings(method)
+
+    def one(kind: str, r: int, **kw) -> tuple[float, list]:
+        out = work / f"out_{kind}_{r}"
+        shutil.rmtree(out, ignore_errors=True)
+        rep = run_batch(folder, out, k_file=k_file, pairing=pairing, settings=settings, **kw)
+        shutil.rmtree(out, ignore_errors=True)
+        return rep.elapsed, [(x["status"], x["num_inliers"], x["reason"]) for x in rep.records]
+
+    t_local, t_dask, same = [], [], True
+    for r in range(rounds):
+        tl, sl = one("local", r, workers=2)
+        # A fresh cluster per round: the local pool starts its processes (and imports vsmatch,
+        # OpenCV, torch in them) inside its time; fresh workers import vsmatch on their first
+        # task, inside the Dask time. Warm workers of an earlier round would skip that.
+        procs, sched_file = start_cluster(work / f"dask{r}", workers=2)
+        try:
+            td, sd = one("dask", r, dask_scheduler_file=sched_file)
+            if r == rounds - 1:
+                per_task = task_overhead_ms(sched_file)
+        finally:
+            stop_cluster(procs)
+        t_local.append(tl)
+        t_dask.append(td)
+        same = same and sl == sd == local_summary
+        print(f"round {r + 1}: --workers 2 {tl:.2f} s, --dask (2 fresh one-thread workers) "
+              f"{td:.2f} s: Dask / local pairs/s {tl / td:.3f}x", flush=True)
+    ratio = sum(t_local) / sum(t_dask)  # pairs/s of Dask over the local pool's, all rounds
+    print(f"Dask / --workers 2 over {rounds} rounds: {ratio:.3f}x (overhead {100 * (1 - ratio):.1f}%); "
+          f"summaries {'identical' if same else 'DIFFER'}; {per_task:.2f} ms per empty task",
+          flush=True)
+    n = len(local_summary)
+    return {"workers": 2, "threads_per_worker": 1, "rounds": rounds,
+            "local_2_workers_s": [round(t, 2) for t in t_local],
+            "dask_s": [round(t, 2) for t in t_dask],
+            "pairs_per_s": {"local_2_workers": round(n * rounds / sum(t_local), 3),
+                            "dask": round(n * rounds / sum(t_dask), 3)},
+            "ratio_dask_to_local": round(ratio, 3), "overhead_fraction": round(1 - ratio, 3),
+            "task_overhead_ms": round(per_task, 3), "agrees_with_local": same}
 
 
 def _settings(method: str):
