@@ -72,7 +72,7 @@ def network_options(command):
 
 
 def precision_option(command):
-    """--precision: the network's arithmetic (vsmatch.runtime.precision; pair, eval)."""
+    """--precision: the network's arithmetic (vsmatch.runtime.precision; pair, batch, eval, reconstruct)."""
     return click.option(
         "--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True,
         help="Network arithmetic: fp32, bf16 (bfloat16 matrix products, torch backend), or auto: "
@@ -474,6 +474,7 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
 @click.option("--cache-dir", type=click.Path(path_type=Path), default=None,
               help="Feature cache folder (default: OUT/features); may be shared between runs.")
 @max_size_option
+@precision_option
 @click.option("--colmap", "colmap_db", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the results as a COLMAP database (cameras, keypoints, matches, "
                    "two-view geometries) for COLMAP's own mapper.")
@@ -483,7 +484,7 @@ def batch_cmd(source: Path, out_dir: Path, pairs_file: Path | None, root: Path |
               k_file: Path | None, cameras: Path | None, pairing: str, method: str | None,
               threshold: float, prob: float, max_iters: int, weights: str, backend: str,
               onnx_file: Path | None, device: str, workers: int, cache_dir: Path | None,
-              max_size: int, quiet: bool, colmap_db: Path | None = None) -> None:
+              max_size: int, precision: str, quiet: bool, colmap_db: Path | None = None) -> None:
     """Relative poses of many pairs: a folder of images (paired by --pairing) or a pairs file.
 
     Resumable (a rerun skips finished pairs); a failed pair is recorded with its reason and the
@@ -496,7 +497,7 @@ def batch_cmd(source: Path, out_dir: Path, pairs_file: Path | None, root: Path |
 
     settings = BatchSettings(method=method or "", weights=weights, backend=backend, device=device,
                              onnx=str(onnx_file) if onnx_file else None, threshold=threshold,
-                             prob=prob, max_iters=max_iters, max_size=max_size)
+                             prob=prob, max_iters=max_iters, max_size=max_size, precision=precision)
     report = run_batch(source, out_dir, pairs_file=pairs_file, root=root, pairing=pairing,
                        k_file=k_file, cameras=cameras, settings=settings, workers=workers,
                        cache_dir=cache_dir, progress=not quiet, console=Console(stderr=True),
@@ -590,11 +591,13 @@ def export_onnx_cmd(weights: str, out_file: Path, opset: int, check_sizes: str, 
 @click.option("--workers", default=1, show_default=True, type=int,
               help="Processes running pairs in parallel; also the mapper's threads.")
 @max_size_option
+@precision_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no table.")
 def reconstruct_cmd(images: Path, out_dir: Path, k_file: Path | None, cameras: Path | None,
                     pairing: str | None, method: str | None, threshold: float, weights: str,
                     backend: str, onnx_file: Path | None, device: str, mapper: str,
-                    min_inliers: int, workers: int, max_size: int, quiet: bool) -> None:
+                    min_inliers: int, workers: int, max_size: int, precision: str,
+                    quiet: bool) -> None:
     """A COLMAP sparse model of a folder of photos, with vsmatch's pairs as its matches.
 
     Runs `vsmatch batch` into OUT/batch (resumable), writes OUT/database.db (COLMAP's
@@ -607,7 +610,7 @@ def reconstruct_cmd(images: Path, out_dir: Path, k_file: Path | None, cameras: P
 
     settings = BatchSettings(method=method or "", weights=weights, backend=backend, device=device,
                              onnx=str(onnx_file) if onnx_file else None, threshold=threshold,
-                             max_size=max_size)
+                             max_size=max_size, precision=precision)
     rep = reconstruct(images, out_dir, k_file=k_file, cameras=cameras, pairing=pairing,
                       settings=settings, workers=workers, mapper=mapper, min_inliers=min_inliers,
                       progress=not quiet,

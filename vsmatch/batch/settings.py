@@ -23,6 +23,7 @@ class BatchSettings:
     max_iters: int = 10000
     num_features: int = SIFT_NUM_FEATURES
     max_size: int = DEFAULT_MAX_SIZE
+    precision: str = "auto"  # the network's arithmetic (vsmatch.runtime.precision)
 
     def fingerprint(self) -> dict[str, Any]:
         """The settings that change results (device and worker count do not)."""
@@ -31,7 +32,7 @@ class BatchSettings:
         from vsmatch.pipeline import is_vsformer
 
         if not is_vsformer(self.method):  # the network settings only matter with the network
-            d.update(weights=None, backend=None, onnx=None)
+            d.update(weights=None, backend=None, onnx=None, precision=None)
         return d
 
 

@@ -66,7 +66,8 @@ class BatchWorker:
         self.est = TwoViewEstimator(method=s.method, weights=s.weights, backend=s.backend,
                                     device=s.device, threshold=s.threshold, prob=s.prob,
                                     max_iters=s.max_iters, onnx=s.onnx,
-                                    num_features=s.num_features, cache=self.cache)
+                                    num_features=s.num_features, cache=self.cache,
+                                    precision=s.precision)
         if is_vsformer(s.method):
             _ = self.est.pruner  # load the model now, once per worker; bad weights fail here
 
