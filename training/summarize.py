@@ -23,15 +23,17 @@ EXTRA = ("strecha_full",)
 
 def collect(dirs: list[Path]) -> tuple[dict[str, dict[str, dict]], dict[str, int]]:
     """{method: {source: summary}} and {source: pairs} from the reports in ``dirs``; a method
-    found in several folders (the same method, other weights) gets the folder name appended."""
+    found for one source in several folders (the same method, other weights) gets the folder
+    name appended."""
     table: dict[str, dict[str, dict]] = {}
     pairs: dict[str, int] = {}
-    seen: dict[str, set[Path]] = {}
+    seen: dict[tuple[str, str], set[Path]] = {}
     for d in dirs:
         for f in d.glob("*.json"):
             if f.stem in HELD_OUT + EXTRA:
                 for m in load_report(f)["methods"]:
-                    seen.setdefault(m, set()).add(d)
+                    seen.setdefault((m, f.stem), set()).add(d)
+    repeated = {m for (m, _), ds in seen.items() if len(ds) > 1}
     for d in dirs:
         for src in HELD_OUT + EXTRA:
             f = d / f"{src}.json"
@@ -40,7 +42,7 @@ def collect(dirs: list[Path]) -> tuple[dict[str, dict[str, dict]], dict[str, int
             rep = load_report(f)
             pairs[src] = rep["num_pairs"]
             for m, s in rep["methods"].items():
-                name = m if len(seen[m]) == 1 else f"{m} ({d.name})"
+                name = f"{m} ({d.name})" if m in repeated else m
                 table.setdefault(name, {})[src] = s
     return table, pairs
 
