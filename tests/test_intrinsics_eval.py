@@ -30,6 +30,12 @@ def first_pair_folder(shared_data: Path, tmp_path: Path, exif: bool) -> Path:
     return root
 
 
+def _gt_focal(shared_data: Path) -> float:
+    line = next(ln for ln in (shared_data / "strecha" / "pairs_gt.txt").read_text().splitlines()
+                if ln.strip() and not ln.startswith("#"))
+    return float(line.split()[4])
+
+
 @pytest.mark.parametrize("mode", ["estimated", "exif"])
 def test_eval_without_gt_intrinsics(shared_data: Path, tmp_path: Path, mode: str) -> None:
     root = first_pair_folder(shared_data, tmp_path, exif=(mode == "exif"))
@@ -44,6 +50,11 @@ def test_eval_without_gt_intrinsics(shared_data: Path, tmp_path: Path, mode: str
     assert row["K0_source"] == expected and row["K1_source"] == expected
     # EXIF is whole millimetres (about +-1.5 %); the estimate is within 3 % on this pair
     assert row["focal_err0_pct"] < 3.0 and row["err_R"] < 1.0
+    if mode == "exif":  # refined by the pair, never outside EXIF's rounding interval
+        f_gt = _gt_focal(shared_data)
+        f35 = round(f_gt / 1536 * 36)
+        f_exif = f35 / 36 * 1536
+        assert abs(row["focal0"] - f_exif) <= f_exif * 0.5 / f35 + 1e-9
     s = rep["methods"]["ratio+poselib"]
     assert s["median_focal_err_pct"] == pytest.approx(
         float(np.median([row["focal_err0_pct"], row["focal_err1_pct"]])))

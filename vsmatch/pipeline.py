@@ -406,13 +406,17 @@ def estimate_with_guesses(
         prefix, _ = parse_method(method)
         if prefix and res.candidates is not None:
             sel = res.candidates  # the network's kept set, the ratio test's survivors
-        else:
+        elif any(free):
             # A classic method on all NN matches: its inliers under the prior K are biased
-            # towards that K (8.8 % median focal error on strecha against 3.4 % from the ratio
+            # towards that K (8.8 % median focal error on strecha against 3.5 % from the ratio
             # test's survivors, docs/intrinsics.md), so the focal comes from the survivors.
             sel = np.asarray(matches.ratios, np.float64).reshape(-1) < LOWE_RATIO
             if sel.sum() < 2 * MIN_MATCHES:
                 sel = res.inliers
+        else:
+            # Under EXIF's K (about 1 % off) the inliers are not biased and are the better set
+            # (strecha, poselib: median pose error 0.78 deg against 0.92 from the survivors).
+            sel = res.inliers
         mi = res.matches[sel]
         p0 = np.asarray(kpts0, np.float64).reshape(-1, 2)[mi[:, 0]]
         p1 = np.asarray(kpts1, np.float64).reshape(-1, 2)[mi[:, 1]]
