@@ -92,7 +92,7 @@ def test_exif_orientation_is_applied(tmp_path: Path) -> None:
     (None, "not found"),
     (b"", "empty"),
     (b"this is not an image at all", "cannot decode"),
-    (b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR", "cannot decode"),  # truncated PNG
+    (b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR", "corrupt PNG .*runs past the end"),  # truncated PNG
 ])
 def test_bad_images(tmp_path: Path, content: bytes | None, match: str) -> None:
     p = tmp_path / "x.png"

@@ -321,8 +321,6 @@ def _huge_png() -> bytes:
             + chunk(b"IDAT", zlib.compress(b"\x00" * 1000)) + chunk(b"IEND", b""))
 
 
-@pytest.mark.xfail(strict=True, reason="features.load_image lets cv2.error out for images "
-                   "above CV_IO_MAX_IMAGE_PIXELS (fix belongs in vsmatch/features.py)")
 def test_image_with_huge_dimensions_is_a_one_line_error() -> None:
     p = _tmpfile(_huge_png(), ".png")
     try:
@@ -332,21 +330,15 @@ def test_image_with_huge_dimensions_is_a_one_line_error() -> None:
         p.unlink()
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="cv2.imread spends 7-20 s on this 1 KB PNG (a chunk "
-                   "length flipped to 6.4 MB), found by the long fuzz run; the fix belongs in "
-                   "vsmatch/features.py (check PNG chunk lengths / decode with a size guard)")
-def test_png_with_a_corrupt_chunk_length_is_refused_quickly() -> None:
-    import time
-
+def test_png_with_a_corrupt_chunk_length_is_refused_before_decoding() -> None:
+    """Found by the long fuzz run: cv2.imread spent 7-20 s on this 1 KB PNG (an IDAT length
+    flipped to 6.4 MB). The chunk walk refuses it without decoding."""
     png = bytearray(_PNG)
     png[33] = 98  # IDAT length 0x00000277 -> 0x00620277
     p = _tmpfile(bytes(png), ".png")
     try:
-        t0 = time.perf_counter()
-        with pytest.raises(VsmatchError):
+        with pytest.raises(VsmatchError, match="corrupt PNG .*runs past the end"):
             load_image(p)
-        assert time.perf_counter() - t0 < 2.0
     finally:
         p.unlink()
 

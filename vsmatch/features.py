@@ -143,12 +143,56 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
         # libjpeg decodes such a file with a warning and paints the missing rows grey, which
         # would silently give keypoints on part of an image.
         raise ImageError(f"truncated JPEG (no end-of-image marker after its scan data): {p}")
+    png_problem = _png_structure_problem(p)
+    if png_problem:
+        # libpng reads a chunk length that runs past the file for seconds before failing.
+        raise ImageError(f"corrupt PNG ({png_problem}): {p}")
     # IMREAD_COLOR | IMREAD_ANYDEPTH: 3 channels, 16-bit kept, EXIF orientation applied
     # (OpenCV skips the orientation only for IMREAD_UNCHANGED / IMREAD_IGNORE_ORIENTATION).
-    img = cv2.imread(str(p), cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
+    try:
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
+    except cv2.error as exc:  # e.g. a header above OpenCV's CV_IO_MAX_IMAGE_PIXELS
+        what = str(exc).strip().splitlines()[-1] if str(exc).strip() else "OpenCV error"
+        raise ImageError(f"cannot decode image ({what[:160]}): {p}") from None
     if img is None or img.size == 0:
         raise ImageError(f"cannot decode image (not an image, truncated or unsupported): {p}")
     return to_rgb_uint8(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_structure_problem(p: Path) -> str | None:
+    """What is wrong with a PNG file's chunk structure, or None (also for non-PNG files).
+
+    Walks the chunks (length, type, data, CRC-32) without decoding: every chunk must fit in the
+    file, have a letter type and a matching CRC, and IEND must come. Corrupt lengths otherwise
+    send libpng reading for seconds before it gives up.
+    """
+    import zlib
+
+    try:
+        with open(p, "rb") as fh:
+            data = fh.read()
+    except OSError:
+        return None  # load_image's own checks and cv2.imread report it
+    if data[:8] != _PNG_SIGNATURE:
+        return None
+    i, n = 8, len(data)
+    while i + 8 <= n:
+        length = int.from_bytes(data[i:i + 4], "big")
+        kind = data[i + 4:i + 8]
+        if not kind.isalpha():
+            return f"bad chunk type at byte {i}"
+        end = i + 8 + length + 4
+        if end > n:
+            return f"{kind.decode('ascii')} chunk of {length} bytes runs past the end of the file"
+        if zlib.crc32(data[i + 4:i + 8 + length]) != int.from_bytes(data[end - 4:end], "big"):
+            return f"{kind.decode('ascii')} chunk fails its CRC check"
+        if kind == b"IEND":
+            return None
+        i = end
+    return "no IEND chunk (truncated)"
 
 
 def _is_truncated_jpeg(p: Path) -> bool:
