@@ -501,19 +501,14 @@ class ExportReport:
 
 def _load_net(weights: str | Path | nn.Module) -> tuple[nn.Module, str, str]:
     """(net, label, sha256 of the file or '')."""
-    import hashlib
-
     from vsmatch.model import DEFAULT_WEIGHTS, load
+    from vsmatch.runtime import weights_digest
 
     if isinstance(weights, nn.Module):
         return weights.float().eval(), "<in-memory VSFormer>", ""
     net = load(weights)  # WeightsError (one line) for a missing or unusable file
     path = DEFAULT_WEIGHTS if str(weights) == "default" else Path(weights)
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return net.float().eval(), str(weights), h.hexdigest()
+    return net.float().eval(), str(weights), weights_digest(path)
 
 
 @contextlib.contextmanager

@@ -14,7 +14,6 @@ inspect, verify) builds on it and is never imported by the library.
 """
 from __future__ import annotations
 
-import hashlib
 import pickle
 import re
 from collections.abc import Callable, Mapping
@@ -212,11 +211,10 @@ def detect_variant(keys: set[str] | Mapping[str, object]) -> str:
 
 
 def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    """SHA-256 (hex) of a file (``vsmatch.runtime.weights_digest``)."""
+    from vsmatch.runtime import weights_digest
+
+    return weights_digest(path)
 
 
 def read_official(path: str | Path) -> dict[str, Tensor]:

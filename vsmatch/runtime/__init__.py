@@ -59,6 +59,18 @@ def with_side(xn: np.ndarray, side: np.ndarray | None, side_inputs: tuple[str, .
     return np.ascontiguousarray(np.concatenate([xn, side], axis=1), dtype=np.float32)
 
 
+def weights_digest(path) -> str:
+    """SHA-256 (hex) of a weights file: what export metadata, conversion metadata and the
+    precision check records identify weights by."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def _load(module: str, name: str):
     try:
         mod = importlib.import_module(module)
