@@ -13,9 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import run_cli
+from conftest import network_input, run_cli
 from vsmatch.errors import VsmatchError
-from vsmatch.geometry import rotation_error_deg
 from vsmatch.model import VSFormer, VSFormerConfig, with_side_inputs
 from vsmatch.runtime.onnx_backend import OnnxPruner
 from vsmatch.train import save_weights
@@ -53,20 +52,38 @@ def test_graph_takes_the_side_columns(exported):
         pr(xn, img, img)
 
 
-def test_cli_pose_matches_the_torch_backend(exported, example_pair, tmp_path):
-    """Both backends through ``vsmatch pair``: the same per-match scores up to float32 near-ties
-    (random weights have many; see tests/test_onnx_export.py) and nearly the same pose (a kept
-    set that differs by a near-tie can move MAGSAC's answer slightly)."""
+def test_real_pair_meets_the_export_standard_and_the_cli_runs_both_backends(exported, shared_data, tmp_path):
+    """On a real strecha pair with its real ratio / mutual columns the graph's decisions are
+    PyTorch's up to float32 margins and, replayed, its scores and E agree (``export.compare``,
+    the standard of tests/test_onnx_export.py: random weights have many near-ties, so plain
+    outputs may differ where a tie flips); ``vsmatch pair`` runs with both backends."""
+    from conftest import read_gt_pair
+    from vsmatch.export import compare
+    from vsmatch.features import FeatureCache, match_nn
+    from vsmatch.model import load
+    from vsmatch.side import side_array
+
     w, onnx = exported
-    poses, scores = {}, {}
+    pr = OnnxPruner(onnx)
+    net = load(w).float().eval()
+    x, i0, i1 = network_input(shared_data / "strecha", 0)
+    p = read_gt_pair(shared_data / "strecha", 0)
+    cache = FeatureCache()
+    m = match_nn(cache.get(p["image0"]).features, cache.get(p["image1"]).features)
+    side = side_array(("ratio", "mutual"), m.ratios, m.mutual, x.shape[1])
+    xs = np.concatenate([x, side[None]], axis=2)
+    check = compare(pr.run_graph(xs, i0, i1), net, xs, i0, i1)
+    assert check.passed, check.failures
     for backend in ("torch", "onnx"):
         out = tmp_path / f"{backend}.json"
-        p = run_cli("pair", example_pair / "image0.png", example_pair / "image1.png",
-                    "--K", example_pair / "K.txt", "--method", "vsformer+magsac", "--weights", w,
-                    "--backend", backend, "--onnx", onnx, "--json", out, "-q")
-        assert p.returncode == 0, p.stderr
-        doc = json.loads(out.read_text())
-        poses[backend], scores[backend] = np.array(doc["R"]), np.array(doc["scores"])
-    differ = np.abs(scores["onnx"] - scores["torch"]) > 1e-3
-    assert differ.mean() < 0.02, differ.mean()
-    assert rotation_error_deg(poses["onnx"], poses["torch"]) < 0.5
+        r = run_cli("pair", p["image0"], p["image1"], "--K", _k_file(tmp_path, p["K0"]),
+                    "--method", "vsformer+magsac", "--weights", w, "--backend", backend,
+                    "--onnx", onnx, "--json", out, "-q")
+        assert r.returncode == 0, r.stderr
+        assert len(json.loads(out.read_text())["scores"]) == x.shape[1]
+
+
+def _k_file(folder, K):
+    path = folder / "K.txt"
+    np.savetxt(path, K)
+    return path
