@@ -6,7 +6,7 @@ OpenCV-shaped API::
     E, mask = vsmatch.findEssentialMat(points1, points2, K, image1=img1, image2=img2,
                                        method=vsmatch.VSFORMER_RANSAC, prob=0.999, threshold=1.0)
     retval, R, t, mask = vsmatch.recoverPose(E, points1, points2, K, mask=mask)
-    result = vsmatch.estimate_pose(img1, img2, K1, K2=None)        # the whole flow
+    result = vsmatch.estimate_pose(img1, img2, K1=None, K2=None)   # the whole flow (no K: EXIF / estimated)
     est = vsmatch.TwoViewEstimator(weights="default", backend="torch", device="cpu")
 
 Points are (N, 2) float pixels, masks (N, 1) uint8 0/1, t is (3, 1), as in OpenCV; images
