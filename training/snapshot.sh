@@ -1,6 +1,7 @@
 #!/bin/sh
 # Keep the campaign in the repository: the compact resume point (weights + step, no Adam
-# moments) and the logs go to training/campaign/ and are committed; with --ship the run's best
+# moments), the best validation weights and the logs go to training/campaign/ and are
+# committed; with --ship the run's best
 # validation weights also become the shipped default (only after eval_heldout.sh shows them
 # better than the current default on the held-out split). Run from the repository root, at
 # most once a session (each commit of a 9 MB file adds it to the history again):
@@ -12,7 +13,7 @@ RUN=${1:-runs/campaign}
 DST=training/campaign
 test -f "$RUN/snapshot.safetensors"
 mkdir -p "$DST"
-for f in snapshot.safetensors log.csv val.csv; do
+for f in snapshot.safetensors best.safetensors log.csv val.csv; do
   test -f "$RUN/$f" && cp "$RUN/$f" "$DST/$f.tmp" && mv "$DST/$f.tmp" "$DST/$f"
 done
 if [ "$SHIP" = 1 ] && test -f "$RUN/best.safetensors"; then
