@@ -336,7 +336,7 @@ def test_truncated_jpeg_detection(tmp_path: Path) -> None:
     def check(name: str, data: bytes) -> bool:
         p = tmp_path / name
         p.write_bytes(data)
-        return _is_truncated_jpeg(p)
+        return _is_truncated_jpeg(p.read_bytes())
 
     for name, data in (("base", base), ("prog", prog), ("thumb", with_thumb),
                        ("trailer", base + b"\0" * 100 + b"more data")):

@@ -139,11 +139,12 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
         raise ImageError(f"image is not readable (permission denied): {p}")
     if p.stat().st_size == 0:
         raise ImageError(f"image file is empty: {p}")
-    if _is_truncated_jpeg(p):
+    data = p.read_bytes()  # once, for both structure checks
+    if _is_truncated_jpeg(data):
         # libjpeg decodes such a file with a warning and paints the missing rows grey, which
         # would silently give keypoints on part of an image.
         raise ImageError(f"truncated JPEG (no end-of-image marker after its scan data): {p}")
-    png_problem = _png_structure_problem(p)
+    png_problem = _png_structure_problem(data)
     if png_problem:
         # libpng reads a chunk length that runs past the file for seconds before failing.
         raise ImageError(f"corrupt PNG ({png_problem}): {p}")
@@ -162,7 +163,7 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def _png_structure_problem(p: Path) -> str | None:
+def _png_structure_problem(data: bytes) -> str | None:
     """What is wrong with a PNG file's chunk structure, or None (also for non-PNG files).
 
     Walks the chunks (length, type, data, CRC-32) without decoding: every chunk must fit in the
@@ -171,11 +172,6 @@ def _png_structure_problem(p: Path) -> str | None:
     """
     import zlib
 
-    try:
-        with open(p, "rb") as fh:
-            data = fh.read()
-    except OSError:
-        return None  # load_image's own checks and cv2.imread report it
     if data[:8] != _PNG_SIGNATURE:
         return None
     i, n = 8, len(data)
@@ -195,8 +191,8 @@ def _png_structure_problem(p: Path) -> str | None:
     return "no IEND chunk (truncated)"
 
 
-def _is_truncated_jpeg(p: Path) -> bool:
-    """True for a JPEG file whose main image stops before its end-of-image (EOI) marker.
+def _is_truncated_jpeg(data: bytes) -> bool:
+    """True for a JPEG file (its bytes) whose main image stops before its end-of-image marker.
 
     The marker segments are walked up to the first start-of-scan (SOS), so that an EXIF
     thumbnail (a whole JPEG inside APP1) cannot stand in for the main image; after it an EOI
@@ -204,11 +200,6 @@ def _is_truncated_jpeg(p: Path) -> bool:
     FF 00, restart markers are FF D0-D7). Anything this walk does not understand is left to the
     decoder (False), so a valid file is never rejected here.
     """
-    try:
-        with open(p, "rb") as fh:
-            data = fh.read()
-    except OSError:
-        return False  # load_image's own checks and cv2.imread report it
     if data[:2] != b"\xff\xd8":
         return False  # not a JPEG
     i, n = 2, len(data)

@@ -212,15 +212,13 @@ def _pose_from_kept(it: dict, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     """PoseLib at 1 px on the kept correspondences of a cache item (the default method's
     robust stage): pixels are K x of the normalised (undistorted) points."""
     from vsmatch import robust
-    from vsmatch.camera import Camera
+    from vsmatch.camera import Camera, denormalize_points
     from vsmatch.geometry import pose_from_essential
 
     x = it["xs"].astype(np.float64)
     idx = np.sort(kept)
     cam0, cam1 = Camera(it["K0"]), Camera(it["K1"])
-    h = np.ones((len(idx), 1))
-    p0 = (np.concatenate([x[idx, :2], h], 1) @ cam0.K.T)[:, :2]
-    p1 = (np.concatenate([x[idx, 2:], h], 1) @ cam1.K.T)[:, :2]
+    p0, p1 = denormalize_points(x[idx, :2], cam0), denormalize_points(x[idx, 2:], cam1)
     E, inl = robust.estimate_essential(p0, p1, cam0, cam1, "poselib", threshold=1.0)
     if E is None:
         raise np.linalg.LinAlgError("no E")
