@@ -291,3 +291,20 @@ def test_dask_option_errors_are_one_line(frames, tmp_path: Path) -> None:
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 2 and len(lines) == 1, r.stderr
     assert lines[0].startswith(f"error: cannot reach the Dask scheduler at tcp://127.0.0.1:{port}")
+
+
+def test_scheduler_probe_sees_a_kill_before_the_client_does(tmp_path: Path) -> None:
+    """A comm error can reach the driver before its client notices the lost scheduler (its
+    status is still "running"): the pool asks the scheduler itself, so the run ends with the
+    one-line "lost the Dask scheduler" error, not a traceback (a CI failure of 2026-12-16)."""
+    from vsmatch.parallel import DaskPool, DaskTarget
+
+    own = Cluster(tmp_path / "cluster")
+    try:
+        own.start(workers=1)
+        with DaskPool(DaskTarget(scheduler_file=str(own.scheduler_file))) as pool:
+            assert not pool._scheduler_lost()
+            kill_group(own.scheduler)
+            assert pool._scheduler_lost()
+    finally:
+        own.stop()

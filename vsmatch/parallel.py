@@ -344,6 +344,18 @@ class DaskPool:
             self._slots_at = now
         return self._nslots
 
+    def _scheduler_lost(self) -> bool:
+        """Whether the scheduler is gone. The client notices a closed connection only after a
+        heartbeat, so a comm error it raised first (CommClosedError from a gather, say) is
+        checked with a direct call to the scheduler."""
+        if self.client is None or self.client.status != "running":
+            return True
+        try:
+            self.client.sync(self.client.scheduler.identity, callback_timeout=10)
+        except Exception:  # noqa: BLE001 - any failure to answer is a lost scheduler here
+            return True
+        return False
+
     def _lost_scheduler(self) -> ClusterError:
         return ClusterError(f"lost the Dask scheduler at {self.address}; the output folder is "
                             "resumable: rerun when the scheduler is back")
@@ -399,7 +411,7 @@ class DaskPool:
                     yield from value
                 submit_more()
         except (CancelledError, asyncio.CancelledError, OSError, TimeoutError):
-            if self.client is not None and self.client.status != "running":
+            if self._scheduler_lost():
                 raise self._lost_scheduler() from None
             raise
         finally:
