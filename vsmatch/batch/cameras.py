@@ -1,7 +1,9 @@
 """Step 2 of a batch run, intrinsics: the one place where each pair's two cameras are resolved.
 
 A run's cameras come from one source: ``--K`` (one camera for every image), ``--cameras`` (a
-per-image table), or the K0/K1 of a pairs file. ``resolve_intrinsics`` picks the source once
+per-image table), the K0/K1 of a pairs file, or, when none is given, the photos themselves
+(``auto``: EXIF, else a focal length estimated per camera, ``selfcal``; the pairs then carry
+their K0/K1 as from a pairs file). ``resolve_intrinsics`` picks the source once
 for the run; ``Intrinsics.cameras(pair)`` gives the two cameras of a pair (in the worker, right
 before the pair is estimated). A new source of intrinsics (EXIF, a COLMAP database) is a new
 branch of ``resolve_intrinsics`` and of ``Intrinsics.cameras``; nothing else needs to change.
@@ -22,11 +24,13 @@ from vsmatch.errors import InputError, VsmatchError, one_line
 @dataclass
 class Intrinsics:
     """Where each image's camera comes from: one ``shared`` camera, a per-image ``table``, or
-    the K of the pairs file (both None). ``source`` describes it for run.json."""
+    the K of each pair (both None: a pairs file's, or self-calibration's when ``auto``).
+    ``source`` describes it for run.json."""
 
     shared: Camera | None = None
     table: CameraTable | None = None
     source: dict[str, Any] = field(default_factory=dict)
+    auto: bool = False
 
     def cameras(self, pair: BatchPair) -> tuple[Camera, Camera]:
         """(camera of image 0, camera of image 1); raises IntrinsicsError/InputError."""
@@ -35,13 +39,17 @@ class Intrinsics:
         if self.table is not None:
             return self.table.get(pair.name0), self.table.get(pair.name1)
         if pair.K0 is None or pair.K1 is None:
+            if self.auto:
+                raise InputError(f"pair {pair.name0} {pair.name1}: no camera for one of its "
+                                 "images (it could not be read)")
             raise InputError(f"pair {pair.name0} {pair.name1} has no intrinsics")
         return Camera(pair.K0), Camera(pair.K1)
 
 
 def resolve_intrinsics(k_file: str | Path | None, cameras: str | Path | None,
-                       pairs: Sequence[BatchPair]) -> Intrinsics:
-    """``--K`` (one camera for all), ``--cameras`` (per image), else the pairs file's K."""
+                       pairs: Sequence[BatchPair], allow_auto: bool = True) -> Intrinsics:
+    """``--K`` (one camera for all), ``--cameras`` (per image), else the pairs file's K, else
+    (``allow_auto``) self-calibration from the photos."""
     if k_file is not None and cameras is not None:
         raise InputError("give either --K (one camera for every image) or --cameras, not both")
     if k_file is not None:
@@ -54,6 +62,8 @@ def resolve_intrinsics(k_file: str | Path | None, cameras: str | Path | None,
                           table=table if table.by_name else None,
                           source={"cameras": str(p)})
     missing = [p for p in pairs if p.K0 is None or p.K1 is None]
+    if missing and allow_auto and len(missing) == len(pairs):
+        return Intrinsics(source={"self_calibrated": "cameras.json"}, auto=True)
     if missing:
         raise InputError(
             f"no intrinsics for pair {missing[0].name0} {missing[0].name1}: give --K (one "

@@ -25,7 +25,8 @@ IMAGE_EXTENSIONS = frozenset(
 
 @dataclass(frozen=True)
 class BatchPair:
-    """One pair of the run. K0/K1 (3, 3) come from a pairs file with intrinsics, else None."""
+    """One pair of the run. K0/K1 (3, 3) come from a pairs file with intrinsics or from
+    self-calibration (then source0/source1 say 'exif', 'estimated' or 'prior'), else None."""
 
     index: int
     name0: str
@@ -33,6 +34,8 @@ class BatchPair:
     stem: str
     K0: np.ndarray | None = None
     K1: np.ndarray | None = None
+    source0: str | None = None
+    source1: str | None = None
 
 
 def _natural_key(name: str) -> list[Any]:

@@ -41,6 +41,7 @@ class Layout:
         self.csv = out / "summary.csv"
         self.json = out / "summary.json"
         self.lock = out / ".lock"
+        self.cameras = out / "cameras.json"  # self-calibrated cameras (batch.selfcal)
 
     def ok(self, pair: BatchPair) -> Path:
         return self.pairs / f"{pair.stem}_matches.npz"
@@ -115,6 +116,8 @@ def result_arrays(res: Any, pair: BatchPair, cam0: Camera, cam1: Camera, seconds
         "nn_matches": np.asarray(res.matches, np.int64),
         "scores": np.asarray(res.scores, np.float32),
         "K0": cam0.K, "K1": cam1.K,
+        # 'file' (--K, --cameras, a pairs file) or self-calibration's 'exif'/'estimated'/'prior'
+        "K0_source": np.array(pair.source0 or "file"), "K1_source": np.array(pair.source1 or "file"),
         "image0": np.array(pair.name0), "image1": np.array(pair.name1),
         "image_size0": np.array(res.image_size0, np.int64),
         "image_size1": np.array(res.image_size1, np.int64),

@@ -2,7 +2,9 @@
 
 ``run_batch`` reads as the steps of a run: pairing, intrinsics, the output folder (lock,
 run.json, temporary files of a killed run), what an earlier run already finished, the feature
-stage, the pair stage, the summary. The two stages run the same task function
+stage, the pair stage, the summary. A run given no intrinsics calibrates its cameras between
+the feature stage and the pair stage (``selfcal``; skipped on resume while OUT/cameras.json
+still holds for the images). The two stages run the same task function
 (``stages.run_task``) on whichever executor ``parallel.open_pool`` gives: the local
 ``WorkerPool`` or a Dask cluster (``--dask``); this module does not know which.
 """
@@ -26,6 +28,13 @@ from vsmatch.batch.results import (
     read_existing,
     write_atomic,
     write_failure,
+)
+from vsmatch.batch.selfcal import (
+    current_cameras,
+    read_cameras,
+    self_calibrate,
+    summary_of,
+    with_cameras,
 )
 from vsmatch.batch.settings import BatchSettings, checked_settings
 from vsmatch.batch.stages import WorkerConfig, init_worker, run_task
@@ -160,7 +169,7 @@ def _chunk(items: int, workers: int) -> int:
 def _lost_image(item: tuple[str, Any], reason: str) -> tuple[str, Any]:
     # An image whose task was lost with its worker is not marked bad: the pair stage
     # describes it again through the cache.
-    return "image", (item[1], None)
+    return "image", (item[1], None, None)
 
 
 def _lost_pair(item: tuple[str, Any], reason: str) -> tuple[str, Any]:
@@ -168,17 +177,35 @@ def _lost_pair(item: tuple[str, Any], reason: str) -> tuple[str, Any]:
     return "pair", make_record(item[1], "failed", reason)
 
 
-def feature_stage(pool, plan: RunPlan, bar) -> dict[str, tuple[str, str]]:
-    """Describe every image the pending pairs need, once -> {bad image: (reason, error type)}."""
+def feature_stage(pool, images: list[str], bar) -> tuple[dict[str, tuple[str, str]], dict[str, Any]]:
+    """Describe every image once -> ({bad image: (reason, error type)}, {image: ImageInfo},
+    the infos only in a self-calibrating run)."""
     failed: dict[str, tuple[str, str]] = {}
-    t_img = bar.add_task("features", total=len(plan.images))
-    for _, (name, failure) in pool.imap_unordered(
-            run_task, [("image", n) for n in plan.images],
-            chunksize=_chunk(len(plan.images), pool.workers), on_lost=_lost_image):
+    infos: dict[str, Any] = {}
+    t_img = bar.add_task("features", total=len(images))
+    for _, (name, failure, info) in pool.imap_unordered(
+            run_task, [("image", n) for n in images],
+            chunksize=_chunk(len(images), pool.workers), on_lost=_lost_image):
         if failure is not None:
             failed[name] = failure
+        elif info is not None:
+            infos[name] = info
         bar.advance(t_img)
-    return failed
+    return failed, infos
+
+
+def calibration_stage(pool, layout: Layout, pairs: list[BatchPair], base: Path, bar
+                      ) -> tuple[list[BatchPair], dict[str, Any], dict[str, tuple[str, str]]]:
+    """A run without intrinsics: describe every image, calibrate the cameras (``selfcal``) ->
+    (the pairs with their cameras, the cameras.json document, the bad images)."""
+    names = list(dict.fromkeys(n for p in pairs for n in (p.name0, p.name1)))
+    failed, infos = feature_stage(pool, names, bar)
+    for n in names:  # an image lost with its workers twice over has no size or EXIF
+        if n not in infos and n not in failed:
+            failed[n] = ("lost: every worker that described it died; rerun to retry",
+                         "ClusterError")
+    doc = self_calibrate(pool, layout, pairs, base, infos, failed, bar)
+    return with_cameras(pairs, doc["images"]), doc, failed
 
 
 def pair_stage(pool, plan: RunPlan, failed_images: dict[str, tuple[str, str]],
@@ -266,19 +293,33 @@ def run_batch(
     with _Lock(layout.lock):
         _check_run_file(layout, settings.fingerprint(), intr.source)
         _remove_stale_temps(layout)
-        plan = plan_run(layout, pairs, base, intr)
+        cams_doc = None
+        if intr.auto:  # cameras from the photos: those of an earlier run while they still hold
+            cams_doc = read_cameras(layout)
+            images = current_cameras(cams_doc, base, [n for p in pairs for n in (p.name0, p.name1)])
+            pairs = with_cameras(pairs, images) if images is not None else pairs
+            cams_doc = cams_doc if images is not None else None
+        calibrate = intr.auto and cams_doc is None
+        plan = None if calibrate else plan_run(layout, pairs, base, intr)
+        busy = calibrate or bool(plan.pending)
         cfg = WorkerConfig(os.path.abspath(base), os.path.abspath(layout.out),
                            os.path.abspath(layout.features), settings, intr)
-        workers = max(1, min(workers, len(plan.pending)))
+        workers = max(1, min(workers, len(pairs) if plan is None else len(plan.pending)))
         failed_images: dict[str, tuple[str, str]] = {}
         bar = _progress(console, progress)
-        with bar, open_pool(workers if plan.pending else 1, init_worker if plan.pending else None,
-                            (cfg,), dask=target if plan.pending else None) as pool:
+        with bar, open_pool(workers if busy else 1, init_worker if busy else None,
+                            (cfg,), dask=target if busy else None) as pool:
+            if calibrate:  # every image described here, so the pair stage needs no feature stage
+                pairs, cams_doc, failed_images = calibration_stage(pool, layout, pairs, base, bar)
+                plan = plan_run(layout, pairs, base, intr)
+            elif plan.pending:
+                failed_images, _ = feature_stage(pool, plan.images, bar)
             if plan.pending:
-                failed_images = feature_stage(pool, plan, bar)
                 pair_stage(pool, plan, failed_images, layout, bar)
             workers = pool.workers
             executor = pool.description
+        if cams_doc is not None:
+            intr.source = summary_of(cams_doc)
         # The finished records, in pair order: what a whole-run export would start from.
         report = BatchReport([r for r in plan.records if r is not None],
                              {n: r for n, (r, _) in failed_images.items()}, layout.out,

@@ -5,9 +5,12 @@ A worker (a local process of ``parallel.WorkerPool`` or a thread of a Dask worke
 task it runs: its feature cache and its estimator, and so the network, loaded once. ``run_task``
 is the one function both executors call:
 
-* ``("image", name)`` -> ``("image", (name, None | (reason, error type)))``: describe one image
-  into the feature cache (OUT/features, or --cache-dir), so that every pair that needs it reads
-  it from there;
+* ``("image", name)`` -> ``("image", (name, None | (reason, error type), None | ImageInfo))``:
+  describe one image into the feature cache (OUT/features, or --cache-dir), so that every pair
+  that needs it reads it from there; in a run without intrinsics also its size and EXIF camera
+  (``selfcal.ImageInfo``);
+* ``("focal", BatchPair)`` -> ``("focal", {"pair", "focal0", "focal1", "error"})``: the focal
+  lengths one pair estimates without K (self-calibration, ``selfcal``);
 * ``("pair", BatchPair)`` -> ``("pair", record)``: estimate one pair and write its result or
   failure file (atomically) before returning its summary record.
 """
@@ -71,14 +74,31 @@ class BatchWorker:
         if is_vsformer(s.method):
             _ = self.est.pruner  # load the model now, once per worker; bad weights fail here
 
-    def extract(self, name: str) -> tuple[str, tuple[str, str] | None]:
+    def extract(self, name: str) -> tuple[str, tuple[str, str] | None, Any]:
         """The feature stage of one image: its features into the cache ->
-        (name, None or (reason, error type))."""
+        (name, None or (reason, error type), its ImageInfo when the run self-calibrates)."""
+        from vsmatch.batch.selfcal import image_info
+
         try:
-            self.cache.get(self.root / name)
-            return name, None
+            feats = self.cache.get(self.root / name)
+            info = image_info(self.root / name, feats.image_size) if self.intrinsics.auto else None
+            return name, None, info
         except Exception as exc:  # noqa: BLE001 - one bad image must not stop the run
-            return name, (failure_reason(exc), type(exc).__name__)
+            return name, (failure_reason(exc), type(exc).__name__), None
+
+    def focal(self, pair: BatchPair) -> dict[str, Any]:
+        """Self-calibration's estimate from one pair: the estimated focal length (pixels) of
+        each image, None where it was not estimated (EXIF, not recoverable, a failure)."""
+        out: dict[str, Any] = {"pair": pair.index, "focal0": None, "focal1": None, "error": None}
+        try:
+            res = self.est.estimate(self.root / pair.name0, self.root / pair.name1)
+        except Exception as exc:  # noqa: BLE001 - a pair that fails just gives no estimate
+            out["error"] = failure_reason(exc)
+            return out
+        for i, (K, src) in enumerate(((res.K0, res.K0_source), (res.K1, res.K1_source))):
+            if src == "estimated":
+                out[f"focal{i}"] = float((K[0, 0] + K[1, 1]) / 2.0)
+        return out
 
     def run_pair(self, pair: BatchPair) -> dict[str, Any]:
         """The pair stage of one pair: estimate it, write its result or failure record;
@@ -111,4 +131,6 @@ def run_task(item: tuple[str, Any]) -> tuple[str, Any]:
     if kind == "image":
         return kind, worker.extract(arg)
     with fixed_torch_threads(PAIR_TORCH_THREADS):
+        if kind == "focal":
+            return kind, worker.focal(arg)
         return kind, worker.run_pair(arg)
