@@ -283,7 +283,14 @@ def test_input_errors_are_one_line(shared_data: Path, tmp_path: Path) -> None:
 
     out = tmp_path / "out"
     assert run(tmp_path / "nope", "--out", out, "--K", K) == (2, f"error: SOURCE not found: {tmp_path / 'nope'}")
-    code, msg = run(folder, "--out", out)
+    # Without --K the run calibrates itself (test_batch_selfcal); a pairs file that gives K
+    # for some pairs only is ambiguous and refused.
+    names = sorted(p.name for p in folder.iterdir())
+    k9 = " ".join(["500 0 310 0 500 94 0 0 1"] * 2)
+    some_K = tmp_path / "some_K.txt"
+    some_K.write_text(f"{names[0]} {names[1]} 0 0 {k9} {' '.join(['1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1'])}\n"
+                      f"{names[1]} {names[0]}\n")
+    code, msg = run(some_K, "--out", out)
     assert code == 2 and "no intrinsics" in msg and "--K" in msg
     code, msg = run(folder, "--out", out, "--K", K, "--cameras", K)
     assert code == 2 and "not both" in msg

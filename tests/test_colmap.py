@@ -272,7 +272,26 @@ def test_ground_truth_poses_chained_from_pairs_agree_with_cameras_txt(shared_dat
     assert max(e["rot_err_deg"] for e in errs) < 0.01 and max(e["dir_err_deg"] for e in errs) < 0.1
 
 
-@pytest.mark.parametrize("case", ["one_image", "no_intrinsics", "no_pairs", "not_a_model"])
+def test_reconstruct_without_intrinsics_self_calibrates(tmp_path, shared_data):
+    """No --K: the batch estimates one focal length for the (EXIF-less) castle camera, the
+    database is UNCALIBRATED and the mapper refines it; the model still matches the truth."""
+    images = link_images(shared_data, tmp_path / "images", [f"{i:04d}.jpg" for i in range(5)])
+    out = tmp_path / "rec"
+    r = run_cli("reconstruct", images, "--out", out, "--method", FAST, "-q")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["num_registered"] == 5 and summary["database"]["calibrated"] is False
+    cams = json.loads((out / "batch" / "cameras.json").read_text())
+    (group,) = cams["groups"].values()
+    assert group["source"] == "estimated" and abs(group["focal"] / 1380.91 - 1) < 0.03
+    est = colmap.read_model(out / "sparse" / "0")
+    f = est["0000.jpg"].camera.K[0, 0]
+    assert abs(f / 1380.91 - 1) < 0.02, f  # refined by bundle adjustment
+    rot = [e["rot_err_deg"] for e in colmap.relative_pose_errors(est, castle_gt(shared_data))]
+    assert np.median(rot) < 0.3, rot
+
+
+@pytest.mark.parametrize("case", ["one_image", "no_pairs", "not_a_model"])
 def test_bad_input_is_one_line(case, tmp_path, shared_data):
     images = tmp_path / "images"
     k = tmp_path / "K.txt"
@@ -281,9 +300,6 @@ def test_bad_input_is_one_line(case, tmp_path, shared_data):
     want_rc = 2
     if case == "one_image":
         link_images(shared_data, images, ["0000.jpg"])
-    elif case == "no_intrinsics":
-        link_images(shared_data, images, ["0000.jpg", "0001.jpg"])
-        args = ["--method", FAST]
     elif case == "no_pairs":
         images.mkdir()
         for n in ("a.jpg", "b.png"):

@@ -99,6 +99,9 @@ class BatchExport:
     pairs: list[ExportPair]
     left_out: dict[str, str]
     image_root: Path | None
+    #: some cameras came from the photos (EXIF or estimated: batch without intrinsics), not
+    #: from a calibration: the database is then UNCALIBRATED and the mapper refines them
+    self_calibrated: bool = False
 
 
 def _cameras_of_result(z: Any) -> tuple[Camera, Camera]:
@@ -153,6 +156,7 @@ def read_batch_output(batch_dir: str | Path) -> BatchExport:
     images: dict[str, ExportImage] = {}
     pairs: list[ExportPair] = []
     seen: set[str] = set()
+    sources: set[str] = set()
     for rec in records:
         seen.update((rec["image0"], rec["image1"]))
         if rec.get("status") != "ok" or not rec.get("result"):
@@ -162,6 +166,7 @@ def read_batch_output(batch_dir: str | Path) -> BatchExport:
             with np.load(path) as z:
                 n0, n1 = str(z["image0"]), str(z["image1"])
                 cam0, cam1 = _cameras_of_result(z)
+                sources.update(str(z[k]) for k in ("K0_source", "K1_source") if k in z.files)
                 _add_image(images, n0, z["keypoints0"], z["image_size0"], cam0, path)
                 _add_image(images, n1, z["keypoints1"], z["image_size1"], cam1, path)
                 pairs.append(ExportPair(n0, n1, np.asarray(z["nn_matches"], np.int64).reshape(-1, 2),
@@ -174,7 +179,8 @@ def read_batch_output(batch_dir: str | Path) -> BatchExport:
         reasons = sorted({r["reason"] for r in records if name in (r["image0"], r["image1"])
                           and r.get("reason")})
         left_out[name] = "no pair with a pose" + (f" ({reasons[0]})" if reasons else "")
-    return BatchExport(images, pairs, left_out, image_root)
+    return BatchExport(images, pairs, left_out, image_root,
+                       self_calibrated=bool(sources - {"file"}))
 
 
 # ============================================================================ the database
@@ -317,9 +323,12 @@ def fundamental_from_essential(E: np.ndarray, K0: np.ndarray, K1: np.ndarray) ->
 
 
 def export_database(batch_dir: str | Path, db_path: str | Path, *,
-                    calibrated: bool = True) -> tuple[DatabaseStats, BatchExport]:
-    """``vsmatch batch --colmap DB``: the database of a finished batch output folder."""
+                    calibrated: bool | None = None) -> tuple[DatabaseStats, BatchExport]:
+    """``vsmatch batch --colmap DB``: the database of a finished batch output folder.
+    ``calibrated`` None: calibrated unless the batch estimated its cameras from the photos."""
     export = read_batch_output(batch_dir)
+    if calibrated is None:
+        calibrated = not export.self_calibrated
     return write_database(export, db_path, calibrated=calibrated), export
 
 
@@ -695,11 +704,6 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
     names = list_images(images)
     if len(names) < 2:
         raise InputError(f"{images} has {len(names)} image(s); at least 2 are needed")
-    if k_file is None and cameras is None:
-        # The hook for EXIF / estimated intrinsics: a cameras file made from them goes in
-        # ``cameras`` with intrinsics_estimated=True.
-        raise IntrinsicsError("reconstruct needs intrinsics: give --K (one camera for every "
-                              "image) or --cameras (per image, or a COLMAP sparse model folder)")
     if out.exists() and not out.is_dir():
         raise InputError(f"--out exists and is not a folder: {out}")
     out.mkdir(parents=True, exist_ok=True)
@@ -714,6 +718,9 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
     timings["batch"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     export = read_batch_output(out / "batch")
+    # Without --K / --cameras the batch took the cameras from the photos (EXIF, else one
+    # estimated focal per camera): they are guesses the mapper refines.
+    intrinsics_estimated = intrinsics_estimated or export.self_calibrated
     for n in names:
         if n not in export.images and n not in export.left_out:
             export.left_out[n] = "in no pair"
