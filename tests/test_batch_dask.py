@@ -150,6 +150,29 @@ def test_dask_run_equals_local_run(frames, cluster: Cluster, tmp_path: Path) -> 
     assert sorted(loaded.values()) == [1, 1], loaded
 
 
+def test_self_calibrated_run_on_dask_equals_local_run(shared_data: Path, cluster: Cluster,
+                                                     tmp_path: Path) -> None:
+    """No --K: the image infos and the focal-length tasks run on the cluster too, and give the
+    local run's cameras.json and results."""
+    import cv2
+
+    folder = tmp_path / "castle"
+    folder.mkdir()
+    for s in sorted((shared_data / "strecha" / "castle-P19" / "images").glob("*.jpg"))[:4]:
+        img = cv2.resize(cv2.imread(str(s)), (768, 512), interpolation=cv2.INTER_AREA)
+        cv2.imwrite(str(folder / s.name), img)
+    local = tmp_path / "local"
+    run_batch(folder, local, pairing="sequential:1")
+    out = tmp_path / "dask"
+    r = run_cli("batch", folder, "--out", out, "--pairing", "sequential:1",
+                "--dask-scheduler-file", cluster.scheduler_file, "-q")
+    assert r.returncode == 0, r.stderr + cluster.log("worker0")
+    cams = [json.loads((d / "cameras.json").read_text()) for d in (local, out)]
+    assert cams[0]["groups"] == cams[1]["groups"]
+    assert [e["source"] for e in cams[1]["images"].values()] == ["estimated"] * 4
+    assert_same(results(out), results(local))
+
+
 def test_killed_driver_resumes(frames, cluster: Cluster, tmp_path: Path) -> None:
     out = tmp_path / "dask"
     proc = start_driver("batch", *batch_args(frames, out, cluster))
