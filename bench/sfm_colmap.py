@@ -145,7 +145,7 @@ def run_colmap(folder: Path, names: list[str], gt: dict, out: Path, threads: int
 
 
 def run_vsmatch(folder: Path, gt: dict, out: Path, method: str, threads: int,
-                min_inliers: int) -> dict:
+                min_inliers: int, sfm_features: int) -> dict:
     """vsmatch reconstruct with the GT intrinsics as a per-image cameras file."""
     cams = out.parent / f"{out.name}_cameras.txt"
     lines = []
@@ -157,7 +157,7 @@ def run_vsmatch(folder: Path, gt: dict, out: Path, method: str, threads: int,
     t0 = time.perf_counter()
     rep = colmap.reconstruct(folder, out, cameras=cams, pairing="exhaustive",
                              settings=BatchSettings(method=method), workers=threads,
-                             min_inliers=min_inliers)
+                             min_inliers=min_inliers, sfm_features=sfm_features)
     total = time.perf_counter() - t0
     res = errors_of(out / "sparse" / "0" if rep.models else None, gt)
     if rep.models:
@@ -181,16 +181,18 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--min-inliers", type=int, default=colmap.MIN_NUM_INLIERS,
                     help="vsmatch reconstruct --min-inliers")
+    ap.add_argument("--sfm-features", type=int, default=colmap.SFM_FEATURES,
+                    help="vsmatch reconstruct --sfm-features (0: the batch's own keypoints)")
     ap.add_argument("--keep", type=Path, default=None, help="keep the outputs here")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="sfm_colmap_")) if args.keep is None else args.keep
     work.mkdir(parents=True, exist_ok=True)
     results = {"cpu": cpu_model(), "method": args.method, "threads": args.threads,
-               "min_inliers": args.min_inliers, "sets": {}}
+               "min_inliers": args.min_inliers, "sfm_features": args.sfm_features, "sets": {}}
     try:
         sets = image_sets(args.dino_images, work)
         print(f"CPU: {results['cpu']}; threads {args.threads}; vsmatch method {args.method}, "
-              f"--min-inliers {args.min_inliers}")
+              f"--min-inliers {args.min_inliers}, --sfm-features {args.sfm_features}")
         print(f"{'set':8} {'pipeline':8} {'reg':>7} {'rot med':>8} {'rot max':>8} {'dir med':>8} "
               f"{'dir max':>8} {'points':>7} {'track':>6} {'reproj':>6} {'seconds':>8}")
         for name in [s.strip() for s in args.sets.split(",") if s.strip()]:
@@ -199,7 +201,7 @@ def main() -> None:
             row["colmap"] = run_colmap(s["folder"], s["names"], s["gt"], work / name / "colmap",
                                        args.threads)
             row["vsmatch"] = run_vsmatch(s["folder"], s["gt"], work / name / "vsmatch", args.method,
-                                         args.threads, args.min_inliers)
+                                         args.threads, args.min_inliers, args.sfm_features)
             for pipe in ("colmap", "vsmatch"):
                 r = row[pipe]
                 print(f"{name:8} {pipe:8} {r['registered']:>3}/{len(s['names']):<3} "

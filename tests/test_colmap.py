@@ -90,7 +90,8 @@ def test_reconstruct_registers_all_and_matches_ground_truth(small_model, shared_
     m = summary["models"][0]
     assert m["num_registered"] == 5 and m["num_points3D"] > 200
     assert m["mean_track_length"] > 2 and 0 < m["mean_reprojection_error_px"] < 1.0
-    assert set(summary["timings_s"]) == {"batch", "database", "mapping", "total"}
+    assert set(summary["timings_s"]) == {"batch", "guided matching", "database", "mapping", "total"}
+    assert summary["settings"]["sfm_features"] == colmap.SFM_FEATURES
     assert summary["database"]["calibrated"] is True and summary["database"]["num_cameras"] == 1
     # COLMAP's binary model, readable by pycolmap, with the known intrinsics kept.
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
@@ -116,9 +117,37 @@ def test_killed_run_left_nothing_half_written_and_resumed(small_model):
 
 
 def test_database_holds_vsmatch_keypoints_matches_and_geometries(small_model):
+    """The database of reconstruct: each image's 8000 keypoints (the guided-matching features)
+    and, per pair, their NN matches, the guided inliers and vsmatch's pose of the pair."""
+    from vsmatch.camera import normalize_points
+    from vsmatch.features import FeatureCache
+    from vsmatch.geometry import sampson_sq
+
     out = small_model["out"]
-    export = colmap.read_batch_output(out / "batch")
-    assert sorted(export.images) == [f"{i:04d}.jpg" for i in range(5)]
+    batch = colmap.read_batch_output(out / "batch")
+    assert sorted(batch.images) == [f"{i:04d}.jpg" for i in range(5)]
+    export = colmap.densify(batch, small_model["images"], out / "batch" / "sfm_features")
+    cache = FeatureCache(out / "batch" / "sfm_features", num_features=colmap.SFM_FEATURES)
+    for name, im in export.images.items():
+        assert 4000 < len(im.keypoints) <= colmap.SFM_FEATURES
+        np.testing.assert_array_equal(im.keypoints, cache.get(small_model["images"] / name)
+                                      .features.keypoints)
+    by_name = {(p.name0, p.name1): p for p in batch.pairs}
+    dense_pairs = 0
+    for p in export.pairs:
+        b = by_name[(p.name0, p.name1)]
+        np.testing.assert_array_equal(p.E, b.E)  # the pose is vsmatch's, unchanged
+        if b.num_inliers < colmap.MIN_NUM_INLIERS:
+            assert len(p.nn_matches) == 0
+            continue
+        dense_pairs += 1
+        assert p.num_inliers > b.num_inliers  # more points for bundle adjustment
+        cam = export.images[p.name0].camera
+        x0 = normalize_points(export.images[p.name0].keypoints[p.nn_matches[p.inliers, 0]], cam)
+        x1 = normalize_points(export.images[p.name1].keypoints[p.nn_matches[p.inliers, 1]], cam)
+        assert np.sqrt(sampson_sq(p.E, x0, x1)).max() * cam.mean_focal < 1.0  # within 1 px
+        assert len(np.unique(p.nn_matches[p.inliers, 1])) == p.num_inliers  # one-to-one
+    assert dense_pairs >= 5
     db = pycolmap.Database.open(str(out / "database.db"))
     try:
         assert db.num_images() == 5 and db.num_cameras() == 1 and db.num_frames() == 5
@@ -339,15 +368,15 @@ def castle_full(shared_data, tmp_path_factory):
 
 @pytest.mark.slow
 def test_castle_p19_default_method_registers_all(castle_full):
-    """Measured (docs/colmap.md): 19/19, median 0.31 deg, max 1.55 deg."""
+    """Measured (docs/colmap.md): 19/19, median 0.106 deg, max 0.95 deg (guided matching of
+    8000 keypoints; 0.31 / 1.55 deg with the batch's own 2000)."""
     est, rot = castle_full
     assert len(est) == 19 and len(rot) == 171
-    assert np.median(rot) < 0.5 and max(rot) < 2.0
+    assert max(rot) < 2.0
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 13's target, not met yet: median 0.31 deg "
-                   "(COLMAP's own pipeline 0.16 deg; docs/colmap.md)")
 def test_castle_p19_median_rotation_error_under_0_2_deg(castle_full):
+    """Issue 13's target (COLMAP's own pipeline: 0.164 deg on the same images)."""
     _, rot = castle_full
     assert np.median(rot) < 0.2

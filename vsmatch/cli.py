@@ -478,13 +478,17 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
 @click.option("--colmap", "colmap_db", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the results as a COLMAP database (cameras, keypoints, matches, "
                    "two-view geometries) for COLMAP's own mapper.")
+@click.option("--sfm-features", default=None, type=int,
+              help="With --colmap: SIFT keypoints per image in the database, matched under each "
+                   "pair's pose (as reconstruct; default 8000, 0 = the batch's own and inliers).")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no table.")
 def batch_cmd(source: Path, out_dir: Path, pairs_file: Path | None, root: Path | None,
               dask_address: str | None, dask_scheduler_file: Path | None,
               k_file: Path | None, cameras: Path | None, pairing: str, method: str | None,
               threshold: float, prob: float, max_iters: int, weights: str, backend: str,
               onnx_file: Path | None, device: str, workers: int, cache_dir: Path | None,
-              max_size: int, precision: str, quiet: bool, colmap_db: Path | None = None) -> None:
+              max_size: int, precision: str, quiet: bool, colmap_db: Path | None = None,
+              sfm_features: int | None = None) -> None:
     """Relative poses of many pairs: a folder of images (paired by --pairing) or a pairs file.
 
     Resumable (a rerun skips finished pairs); a failed pair is recorded with its reason and the
@@ -495,6 +499,10 @@ def batch_cmd(source: Path, out_dir: Path, pairs_file: Path | None, root: Path |
     from vsmatch.batch import BatchSettings, render_summary, run_batch
     from vsmatch.errors import PartialFailure
 
+    if sfm_features is not None and colmap_db is None:
+        raise InputError("--sfm-features is for the database: give --colmap DB too")
+    if sfm_features is not None and sfm_features < 0:
+        raise InputError(f"--sfm-features must be >= 0, got {sfm_features}")
     settings = BatchSettings(method=method or "", weights=weights, backend=backend, device=device,
                              onnx=str(onnx_file) if onnx_file else None, threshold=threshold,
                              prob=prob, max_iters=max_iters, max_size=max_size, precision=precision)
@@ -507,9 +515,10 @@ def batch_cmd(source: Path, out_dir: Path, pairs_file: Path | None, root: Path |
         out.print(render_summary(report))
         out.print(f"results in {out_dir / 'pairs'}, summary in {out_dir / 'summary.csv'}")
     if colmap_db is not None:
-        from vsmatch.colmap import MIN_NUM_INLIERS, export_database
+        from vsmatch.colmap import MIN_NUM_INLIERS, SFM_FEATURES, export_database
 
-        db, _ = export_database(out_dir, colmap_db)
+        db, _ = export_database(out_dir, colmap_db,
+                                sfm_features=SFM_FEATURES if sfm_features is None else sfm_features)
         if not quiet:
             Console().print(f"COLMAP database {db.path}: {db.num_images} images, {db.num_cameras} "
                             f"camera(s), {db.num_pairs} pairs ({db.num_verified} with {MIN_NUM_INLIERS}+ "
@@ -588,6 +597,9 @@ def export_onnx_cmd(weights: str, out_file: Path, opset: int, check_sizes: str, 
               help="Pairs with fewer inlier matches stay out of the mapper's view graph (COLMAP's "
                    "min_num_matches, 15 in COLMAP): keeps out the confident but wrong poses of "
                    "pairs that see alike structure (docs/colmap.md).")
+@click.option("--sfm-features", default=None, type=int,
+              help="SIFT keypoints per image in the database, matched under each pair's pose "
+                   "(guided matching; default 8000, 0 = the batch's own 2000 and inliers).")
 @click.option("--workers", default=1, show_default=True, type=int,
               help="Processes running pairs in parallel; also the mapper's threads.")
 @max_size_option
@@ -596,8 +608,8 @@ def export_onnx_cmd(weights: str, out_file: Path, opset: int, check_sizes: str, 
 def reconstruct_cmd(images: Path, out_dir: Path, k_file: Path | None, cameras: Path | None,
                     pairing: str | None, method: str | None, threshold: float, weights: str,
                     backend: str, onnx_file: Path | None, device: str, mapper: str,
-                    min_inliers: int, workers: int, max_size: int, precision: str,
-                    quiet: bool) -> None:
+                    min_inliers: int, sfm_features: int | None, workers: int, max_size: int,
+                    precision: str, quiet: bool) -> None:
     """A COLMAP sparse model of a folder of photos, with vsmatch's pairs as its matches.
 
     Runs `vsmatch batch` into OUT/batch (resumable), writes OUT/database.db (COLMAP's
@@ -606,13 +618,14 @@ def reconstruct_cmd(images: Path, out_dir: Path, k_file: Path | None, cameras: P
     from rich.console import Console
 
     from vsmatch.batch import BatchSettings
-    from vsmatch.colmap import reconstruct, render_report
+    from vsmatch.colmap import SFM_FEATURES, reconstruct, render_report
 
     settings = BatchSettings(method=method or "", weights=weights, backend=backend, device=device,
                              onnx=str(onnx_file) if onnx_file else None, threshold=threshold,
                              max_size=max_size, precision=precision)
     rep = reconstruct(images, out_dir, k_file=k_file, cameras=cameras, pairing=pairing,
                       settings=settings, workers=workers, mapper=mapper, min_inliers=min_inliers,
+                      sfm_features=SFM_FEATURES if sfm_features is None else sfm_features,
                       progress=not quiet,
                       console=Console(stderr=True))
     if not quiet:

@@ -56,6 +56,14 @@ MAPPERS = ("incremental", "global")
 # castle-P19 rot. error median/max 2.06/177 -> 0.31/1.55 deg, dino (24) 1.21/169 -> 0.27/0.60,
 # every image registered in both (docs/colmap.md).
 MIN_NUM_INLIERS = 100
+# Keypoints per image in the database (``--sfm-features``; 0: the batch's own). The network
+# prunes the 2000 matches it was trained on and gives each pair its pose; bundle adjustment
+# gains from many more points, so the database gets this many SIFT keypoints per image and,
+# for every pair with a pose, their mutual nearest neighbours that pass Lowe's ratio test and
+# lie within the threshold of that pose's epipolar geometry (guided matching: the pose is
+# vsmatch's, the matches only refine the model). castle-P19, default method: median
+# relative-rotation error 0.31 -> 0.11 deg (docs/colmap.md).
+SFM_FEATURES = 8000
 
 
 # ============================================================================ reading batch output
@@ -181,6 +189,66 @@ def read_batch_output(batch_dir: str | Path) -> BatchExport:
         left_out[name] = "no pair with a pose" + (f" ({reasons[0]})" if reasons else "")
     return BatchExport(images, pairs, left_out, image_root,
                        self_calibrated=bool(sources - {"file"}))
+
+
+# ============================================================================ guided matches
+
+
+def guided_inliers(matches, kpts0: np.ndarray, kpts1: np.ndarray, cam0: Camera, cam1: Camera,
+                   E: np.ndarray, threshold_px: float, ratio: float | None = None) -> np.ndarray:
+    """(M,) bool: which NN ``matches`` (features.Matches) are mutual, pass Lowe's ratio test
+    and have a Sampson error under E below ``threshold_px`` (pixels at the mean focal length
+    of both cameras; distortion undone through the cameras)."""
+    from vsmatch.camera import normalize_points
+    from vsmatch.geometry import sampson_sq
+    from vsmatch.pipeline import LOWE_RATIO
+
+    m = np.asarray(matches.matches, np.int64).reshape(-1, 2)
+    if len(m) == 0:
+        return np.zeros(0, bool)
+    x0 = normalize_points(np.asarray(kpts0, np.float64)[m[:, 0]], cam0)
+    x1 = normalize_points(np.asarray(kpts1, np.float64)[m[:, 1]], cam1)
+    f = (cam0.mean_focal + cam1.mean_focal) / 2.0
+    d2 = sampson_sq(E, x0, x1) * f * f
+    r = LOWE_RATIO if ratio is None else ratio
+    return np.asarray(matches.mutual, bool) & (np.asarray(matches.ratios) < r) & (d2 < threshold_px ** 2)
+
+
+def densify(export: BatchExport, image_root: str | Path, cache_dir: str | Path, *,
+            num_features: int = SFM_FEATURES, max_size: int | None = None,
+            threshold: float = 1.0, min_inliers: int = MIN_NUM_INLIERS) -> BatchExport:
+    """``export`` with ``num_features`` SIFT keypoints per image (cached in ``cache_dir``) and,
+    for every pair with ``min_inliers``+ inliers, the guided matches of those keypoints
+    under the pair's E as its inliers (its pose unchanged). Pairs with fewer inliers keep
+    their pose but get no matches (the mapper would not use them; matching them would cost
+    as much as the others)."""
+    from vsmatch.features import DEFAULT_MAX_SIZE, FeatureCache, match_nn
+
+    root = Path(image_root)
+    cache = FeatureCache(cache_dir, num_features=num_features, max_items=64,
+                         max_size=DEFAULT_MAX_SIZE if max_size is None else max_size)
+    feats = {}
+    images: dict[str, ExportImage] = {}
+    for name, im in export.images.items():
+        f = cache.get(root / name)
+        if tuple(f.image_size) != tuple(im.size):
+            raise InputError(f"{root / name} is {f.image_size[0]}x{f.image_size[1]} now, the "
+                             f"batch saw {im.size[0]}x{im.size[1]}: rerun the batch")
+        feats[name] = f.features
+        images[name] = ExportImage(name, f.features.keypoints.astype(np.float32), im.size, im.camera)
+    pairs = []
+    for p in export.pairs:
+        if p.num_inliers < min_inliers:
+            pairs.append(ExportPair(p.name0, p.name1, np.zeros((0, 2), np.int64),
+                                    np.zeros(0, bool), p.E, p.R, p.t))
+            continue
+        f0, f1 = feats[p.name0], feats[p.name1]
+        nn = match_nn(f0, f1)
+        inl = guided_inliers(nn, f0.keypoints, f1.keypoints, images[p.name0].camera,
+                             images[p.name1].camera, p.E, threshold)
+        pairs.append(ExportPair(p.name0, p.name1, nn.matches.astype(np.int64), inl, p.E, p.R, p.t))
+    return BatchExport(images, pairs, dict(export.left_out), export.image_root,
+                       self_calibrated=export.self_calibrated)
 
 
 # ============================================================================ the database
@@ -323,13 +391,33 @@ def fundamental_from_essential(E: np.ndarray, K0: np.ndarray, K1: np.ndarray) ->
 
 
 def export_database(batch_dir: str | Path, db_path: str | Path, *,
-                    calibrated: bool | None = None) -> tuple[DatabaseStats, BatchExport]:
+                    calibrated: bool | None = None, sfm_features: int = SFM_FEATURES,
+                    min_inliers: int = MIN_NUM_INLIERS) -> tuple[DatabaseStats, BatchExport]:
     """``vsmatch batch --colmap DB``: the database of a finished batch output folder.
-    ``calibrated`` None: calibrated unless the batch estimated its cameras from the photos."""
+    ``calibrated`` None: calibrated unless the batch estimated its cameras from the photos.
+    ``sfm_features`` > 0: the dense keypoints and guided matches of ``densify`` (cached in
+    BATCH/sfm_features), else the batch's own keypoints, NN matches and inliers."""
     export = read_batch_output(batch_dir)
     if calibrated is None:
         calibrated = not export.self_calibrated
-    return write_database(export, db_path, calibrated=calibrated), export
+    if sfm_features < 0:
+        raise InputError(f"--sfm-features must be >= 0, got {sfm_features}")
+    if sfm_features:
+        if export.image_root is None:
+            raise InputError(f"{batch_dir}/summary.json does not say where the images are")
+        run = _run_settings(batch_dir)
+        export = densify(export, export.image_root, Path(batch_dir) / "sfm_features",
+                         num_features=sfm_features, max_size=run.get("max_size"),
+                         threshold=float(run.get("threshold", 1.0)), min_inliers=min_inliers)
+    return write_database(export, db_path, calibrated=calibrated, min_inliers=min_inliers), export
+
+
+def _run_settings(batch_dir: str | Path) -> dict[str, Any]:
+    """The settings of a batch output folder (its run.json), {} when unreadable."""
+    try:
+        return json.loads((Path(batch_dir) / "run.json").read_text(encoding="utf-8"))["settings"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
 
 
 def _left_out_hint(left_out: dict[str, str]) -> str:
@@ -685,6 +773,7 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
                 cameras: str | Path | None = None, pairing: str | None = None,
                 settings=None, workers: int = 1, mapper: str = "incremental",
                 min_inliers: int = MIN_NUM_INLIERS, intrinsics_estimated: bool = False,
+                sfm_features: int = SFM_FEATURES,
                 progress: bool = False,
                 console=None) -> ReconstructReport:
     """Folder of photos -> DIR/batch (vsmatch batch), DIR/database.db, DIR/sparse/N, summary.
@@ -704,6 +793,10 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
     names = list_images(images)
     if len(names) < 2:
         raise InputError(f"{images} has {len(names)} image(s); at least 2 are needed")
+    if min_inliers < 1:
+        raise InputError(f"--min-inliers must be >= 1, got {min_inliers}")
+    if sfm_features < 0:
+        raise InputError(f"--sfm-features must be >= 0, got {sfm_features}")
     if out.exists() and not out.is_dir():
         raise InputError(f"--out exists and is not a folder: {out}")
     out.mkdir(parents=True, exist_ok=True)
@@ -724,11 +817,17 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
     for n in names:
         if n not in export.images and n not in export.left_out:
             export.left_out[n] = "in no pair"
-    if min_inliers < 1:
-        raise InputError(f"--min-inliers must be >= 1, got {min_inliers}")
+    timings["database"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if sfm_features:
+        export = densify(export, images, out / "batch" / "sfm_features", num_features=sfm_features,
+                         max_size=getattr(settings, "max_size", None),
+                         threshold=getattr(settings, "threshold", 1.0), min_inliers=min_inliers)
+    timings["guided matching"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     db = write_database(export, out / "database.db", calibrated=not intrinsics_estimated,
                         min_inliers=min_inliers)
-    timings["database"] = time.perf_counter() - t0
+    timings["database"] += time.perf_counter() - t0
     t0 = time.perf_counter()
     models = run_mapper(db.path, images, out / "sparse", mapper=mapper,
                         refine_intrinsics=intrinsics_estimated, min_inliers=min_inliers,
@@ -742,7 +841,8 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
             where = next((m.index for m in models if n in m.registered), None)
             left[n] = ("not registered by the mapper" if where is None
                        else f"registered only in the smaller model sparse/{where}")
-    s = {**report_settings(report, pairing, mapper), "min_inliers": min_inliers}
+    s = {**report_settings(report, pairing, mapper), "min_inliers": min_inliers,
+         "sfm_features": sfm_features}
     rep = ReconstructReport(out, len(names), report, db, models, left, timings, mapper, s)
     write_summary(rep)
     if not models:

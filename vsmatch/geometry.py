@@ -286,6 +286,18 @@ def pose_from_essential(
     return R, t, ok
 
 
+def sampson_sq(F: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+    """Squared Sampson distances of (N, 2) matches p0 -> p1 under F (x1ᵀ F x0 = 0): pixels²
+    for pixel points and a fundamental matrix, normalised units² for normalised points and E."""
+    x0 = np.c_[p0, np.ones(len(p0))]
+    x1 = np.c_[p1, np.ones(len(p1))]
+    Fx0 = x0 @ np.asarray(F, np.float64).T
+    Ftx1 = x1 @ np.asarray(F, np.float64)
+    num = np.sum(x1 * Fx0, axis=1) ** 2
+    den = Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2
+    return num / np.maximum(den, 1e-300)
+
+
 def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
     """Angle of R_estᵀ R_gt in degrees, in [0, 180].
 

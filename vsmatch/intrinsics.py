@@ -33,6 +33,7 @@ import numpy as np
 
 from vsmatch.camera import Camera, make_K
 from vsmatch.errors import ImageError
+from vsmatch.geometry import sampson_sq
 
 SOURCES = ("file", "exif", "estimated", "prior")
 PRIOR_FOCAL_FACTOR = 1.2  # COLMAP's default focal length prior, times max(w, h)
@@ -286,17 +287,6 @@ def _K(f: float, size: tuple[int, int]) -> np.ndarray:
     return make_K(f, f, c[0], c[1])
 
 
-def _sampson_sq(F: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
-    """Squared Sampson distances (pixels²) of (N, 2) pixel matches under F."""
-    x0 = np.c_[p0, np.ones(len(p0))]
-    x1 = np.c_[p1, np.ones(len(p1))]
-    Fx0 = x0 @ F.T
-    Ftx1 = x1 @ F
-    num = np.sum(x1 * Fx0, axis=1) ** 2
-    den = Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2
-    return num / np.maximum(den, 1e-300)
-
-
 def fundamental_from_essential(E: np.ndarray, K0: np.ndarray, K1: np.ndarray) -> np.ndarray:
     """F = K1⁻ᵀ E K0⁻¹ (x1ᵀ F x0 = 0 in pixels), scaled to unit Frobenius norm."""
     F = np.linalg.inv(K1).T @ np.asarray(E, np.float64).reshape(3, 3) @ np.linalg.inv(K0)
@@ -320,7 +310,7 @@ def _profile_cost(p0, p1, R, t, f0, f1, size0, size1) -> float:
                                            {"max_iterations": 50})
     tx = np.array([[0, -pose.t[2], pose.t[1]], [pose.t[2], 0, -pose.t[0]], [-pose.t[1], pose.t[0], 0]])
     F = np.linalg.inv(_K(f1, size1)).T @ (tx @ pose.R) @ np.linalg.inv(_K(f0, size0))
-    return float(np.sum(_sampson_sq(F, p0, p1)))
+    return float(np.sum(sampson_sq(F, p0, p1)))
 
 
 def _homography_explains(p0, p1, threshold: float) -> bool:
