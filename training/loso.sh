@@ -4,11 +4,12 @@
 # sources ("all") and once without each of strecha and middlebury_dino, then every run's best
 # weights evaluated on that source's held-out part and on strecha_full:
 #   sh training/loso.sh [STEPS]        (default 1500 steps of batch 4 at N = 1000)
+# The synthetic part is cache/synth_hard_train.h5 (docs/training.md: dataset synth --style hard).
 # Outputs: runs/loso_{all,no_strecha,no_dino}/ and out/loso_*/ (eval_heldout.sh reports).
 cd "$(dirname "$0")/.." || exit 1
 export OMP_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE
 STEPS=${1:-1500}
-SYN=cache/synth_hard_train.h5,cache/synth_train.h5
+SYN=cache/synth_hard_train.h5
 S=cache/strecha_train.h5*2
 K=cache/kitti_train.h5*2
 D=cache/middlebury_dino_train.h5*2
