@@ -133,7 +133,7 @@ def test_database_holds_vsmatch_keypoints_matches_and_geometries(small_model):
         np.testing.assert_array_equal(im.keypoints, cache.get(small_model["images"] / name)
                                       .features.keypoints)
     by_name = {(p.name0, p.name1): p for p in batch.pairs}
-    dense_pairs = 0
+    dense_pairs = guided = 0
     for p in export.pairs:
         b = by_name[(p.name0, p.name1)]
         np.testing.assert_array_equal(p.E, b.E)  # the pose is vsmatch's, unchanged
@@ -141,13 +141,20 @@ def test_database_holds_vsmatch_keypoints_matches_and_geometries(small_model):
             assert len(p.nn_matches) == 0
             continue
         dense_pairs += 1
-        assert p.num_inliers > b.num_inliers  # more points for bundle adjustment
-        cam = export.images[p.name0].camera
-        x0 = normalize_points(export.images[p.name0].keypoints[p.nn_matches[p.inliers, 0]], cam)
-        x1 = normalize_points(export.images[p.name1].keypoints[p.nn_matches[p.inliers, 1]], cam)
-        assert np.sqrt(sampson_sq(p.E, x0, x1)).max() * cam.mean_focal < 1.0  # within 1 px
-        assert len(np.unique(p.nn_matches[p.inliers, 1])) == p.num_inliers  # one-to-one
-    assert dense_pairs >= 5
+        kp0 = export.images[p.name0].keypoints[p.nn_matches[p.inliers, 0]]
+        kp1 = export.images[p.name1].keypoints[p.nn_matches[p.inliers, 1]]
+        assert len(np.unique(p.nn_matches[p.inliers, 1])) == p.num_inliers  # one to one
+        if p.num_inliers >= b.num_inliers:  # guided: more points for bundle adjustment
+            guided += 1
+            cam = export.images[p.name0].camera
+            x0, x1 = normalize_points(kp0, cam), normalize_points(kp1, cam)
+            assert np.sqrt(sampson_sq(p.E, x0, x1)).max() * cam.mean_focal < 1.0  # within 1 px
+        else:  # the pair's own inliers, the same points in the dense keypoints' indices
+            own = {(tuple(a), tuple(c)) for a, c in zip(
+                batch.images[p.name0].keypoints[b.nn_matches[b.inliers, 0]].tolist(),
+                batch.images[p.name1].keypoints[b.nn_matches[b.inliers, 1]].tolist())}
+            assert {(tuple(a), tuple(c)) for a, c in zip(kp0.tolist(), kp1.tolist())} <= own
+    assert dense_pairs >= 5 and guided >= 5
     db = pycolmap.Database.open(str(out / "database.db"))
     try:
         assert db.num_images() == 5 and db.num_cameras() == 1 and db.num_frames() == 5

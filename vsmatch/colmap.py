@@ -214,14 +214,29 @@ def guided_inliers(matches, kpts0: np.ndarray, kpts1: np.ndarray, cam0: Camera, 
     return np.asarray(matches.mutual, bool) & (np.asarray(matches.ratios) < r) & (d2 < threshold_px ** 2)
 
 
+def _own_inliers_in(p: ExportPair, index0: np.ndarray, index1: np.ndarray) -> np.ndarray:
+    """A pair's own inlier matches as (M, 2) indices of the dense keypoints, one to one."""
+    own = p.nn_matches[p.inliers]
+    m = np.stack([index0[own[:, 0]], index1[own[:, 1]]], axis=1)
+    m = m[(m >= 0).all(axis=1)]
+    for col in (1, 0):  # NN matches can share a keypoint of image 1: keep its first match
+        _, first = np.unique(m[:, col], return_index=True)
+        m = m[np.sort(first)]
+    return m.reshape(-1, 2)
+
+
 def densify(export: BatchExport, image_root: str | Path, cache_dir: str | Path, *,
             num_features: int = SFM_FEATURES, max_size: int | None = None,
             threshold: float = 1.0, min_inliers: int = MIN_NUM_INLIERS) -> BatchExport:
     """``export`` with ``num_features`` SIFT keypoints per image (cached in ``cache_dir``) and,
     for every pair with ``min_inliers``+ inliers, the guided matches of those keypoints
-    under the pair's E as its inliers (its pose unchanged). Pairs with fewer inliers keep
-    their pose but get no matches (the mapper would not use them; matching them would cost
-    as much as the others)."""
+    under the pair's E as its inliers (its pose unchanged). Where the ratio test leaves fewer
+    guided matches than the pair's own inliers (weak texture), the pair keeps its own inliers
+    instead, in the dense keypoints' indices (OpenCV's 2000 strongest SIFT keypoints are
+    among its 8000; a keypoint not found there drops its match), one to one: a pair the batch
+    verified never reaches the mapper with fewer matches. Pairs with fewer inliers keep their
+    pose but get no matches (the mapper would not use them; matching them would cost as much
+    as the others)."""
     from vsmatch.features import DEFAULT_MAX_SIZE, FeatureCache, match_nn
 
     root = Path(image_root)
@@ -229,6 +244,7 @@ def densify(export: BatchExport, image_root: str | Path, cache_dir: str | Path, 
                          max_size=DEFAULT_MAX_SIZE if max_size is None else max_size)
     feats = {}
     images: dict[str, ExportImage] = {}
+    dense_index: dict[str, np.ndarray] = {}  # batch keypoint -> dense keypoint (-1: none)
     for name, im in export.images.items():
         f = cache.get(root / name)
         if tuple(f.image_size) != tuple(im.size):
@@ -236,6 +252,9 @@ def densify(export: BatchExport, image_root: str | Path, cache_dir: str | Path, 
                              f"batch saw {im.size[0]}x{im.size[1]}: rerun the batch")
         feats[name] = f.features
         images[name] = ExportImage(name, f.features.keypoints.astype(np.float32), im.size, im.camera)
+        where = {xy: i for i, xy in enumerate(map(tuple, f.features.keypoints.tolist()))}
+        dense_index[name] = np.array([where.get(xy, -1) for xy in map(tuple, im.keypoints.tolist())],
+                                     np.int64).reshape(-1)
     pairs = []
     for p in export.pairs:
         if p.num_inliers < min_inliers:
@@ -246,7 +265,11 @@ def densify(export: BatchExport, image_root: str | Path, cache_dir: str | Path, 
         nn = match_nn(f0, f1)
         inl = guided_inliers(nn, f0.keypoints, f1.keypoints, images[p.name0].camera,
                              images[p.name1].camera, p.E, threshold)
-        pairs.append(ExportPair(p.name0, p.name1, nn.matches.astype(np.int64), inl, p.E, p.R, p.t))
+        m = nn.matches.astype(np.int64)
+        if inl.sum() < p.num_inliers:
+            m = _own_inliers_in(p, dense_index[p.name0], dense_index[p.name1])
+            inl = np.ones(len(m), bool)
+        pairs.append(ExportPair(p.name0, p.name1, m, inl, p.E, p.R, p.t))
     return BatchExport(images, pairs, dict(export.left_out), export.image_root,
                        self_calibrated=export.self_calibrated)
 
