@@ -71,7 +71,8 @@ def image_sets(dino_images: int, work: Path) -> dict[str, dict]:
     sub = work / "dino_images"
     sub.mkdir(parents=True, exist_ok=True)
     for n in names:
-        (sub / n).symlink_to(dino / n)
+        if not (sub / n).is_symlink():  # a --keep folder of an earlier run has them
+            (sub / n).symlink_to(dino / n)
     sets["dino"] = {"folder": sub, "names": names, "gt": colmap.read_poses(dino / "cameras.txt"),
                     "cycle_deg": 0.0}
     return sets
