@@ -375,7 +375,7 @@ def castle_full(shared_data, tmp_path_factory):
 
 @pytest.mark.slow
 def test_castle_p19_default_method_registers_all(castle_full):
-    """Measured (docs/colmap.md): 19/19, median 0.106 deg, max 0.95 deg (guided matching of
+    """Measured (docs/colmap.md): 19/19, median 0.153 deg, max 1.15 deg (guided matching of
     8000 keypoints; 0.31 / 1.55 deg with the batch's own 2000)."""
     est, rot = castle_full
     assert len(est) == 19 and len(rot) == 171

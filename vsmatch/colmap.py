@@ -62,7 +62,7 @@ MIN_NUM_INLIERS = 100
 # for every pair with a pose, their mutual nearest neighbours that pass Lowe's ratio test and
 # lie within the threshold of that pose's epipolar geometry (guided matching: the pose is
 # vsmatch's, the matches only refine the model). castle-P19, default method: median
-# relative-rotation error 0.31 -> 0.11 deg (docs/colmap.md).
+# relative-rotation error 0.31 -> 0.15 deg (docs/colmap.md).
 SFM_FEATURES = 8000
 
 
