@@ -387,3 +387,19 @@ def test_castle_p19_median_rotation_error_under_0_2_deg(castle_full):
     """Issue 13's target (COLMAP's own pipeline: 0.164 deg on the same images)."""
     _, rot = castle_full
     assert np.median(rot) < 0.2
+
+
+def test_sfm_features_options_are_checked_first(tmp_path, shared_data):
+    images = link_images(shared_data, tmp_path / "images", ["0000.jpg", "0001.jpg"])
+    for cmd, extra, msg in (("batch", [], "give --colmap DB too"),
+                            ("batch", ["--colmap", tmp_path / "db.db", "--sfm-features", "-1"],
+                             "must be >= 0"),
+                            ("reconstruct", ["--sfm-features", "-1"], "must be >= 0")):
+        args = [cmd, images, "--out", tmp_path / f"out_{cmd}", "--method", FAST, *extra]
+        if "--sfm-features" not in extra:
+            args += ["--sfm-features", "10"]
+        r = run_cli(*args, "-q")
+        assert r.returncode == 2, r.stderr
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and msg in lines[0], r.stderr
+    assert not (tmp_path / "out_reconstruct" / "batch").exists()  # refused before any work
