@@ -47,9 +47,9 @@ class Intrinsics:
 
 
 def resolve_intrinsics(k_file: str | Path | None, cameras: str | Path | None,
-                       pairs: Sequence[BatchPair], allow_auto: bool = True) -> Intrinsics:
+                       pairs: Sequence[BatchPair]) -> Intrinsics:
     """``--K`` (one camera for all), ``--cameras`` (per image), else the pairs file's K, else
-    (``allow_auto``) self-calibration from the photos."""
+    (no pair has K) self-calibration from the photos."""
     if k_file is not None and cameras is not None:
         raise InputError("give either --K (one camera for every image) or --cameras, not both")
     if k_file is not None:
@@ -62,7 +62,7 @@ def resolve_intrinsics(k_file: str | Path | None, cameras: str | Path | None,
                           table=table if table.by_name else None,
                           source={"cameras": str(p)})
     missing = [p for p in pairs if p.K0 is None or p.K1 is None]
-    if missing and allow_auto and len(missing) == len(pairs):
+    if missing and len(missing) == len(pairs):
         return Intrinsics(source={"self_calibrated": "cameras.json"}, auto=True)
     if missing:
         raise InputError(

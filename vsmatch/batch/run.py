@@ -200,12 +200,12 @@ def calibration_stage(pool, layout: Layout, pairs: list[BatchPair], base: Path, 
     (the pairs with their cameras, the cameras.json document, the bad images)."""
     names = list(dict.fromkeys(n for p in pairs for n in (p.name0, p.name1)))
     failed, infos = feature_stage(pool, names, bar)
-    for n in names:  # an image lost with its workers twice over has no size or EXIF
-        if n not in infos and n not in failed:
-            failed[n] = ("lost: every worker that described it died; rerun to retry",
-                         "ClusterError")
     doc = self_calibrate(pool, layout, pairs, base, infos, failed, bar)
-    return with_cameras(pairs, doc["images"]), doc, failed
+    # An image lost with its workers twice over has no size or EXIF: its pairs fail this run,
+    # and cameras.json does not list it, so a rerun calibrates again and retries it.
+    lost = {n: ("lost: every worker that described it died; rerun to retry", "ClusterError")
+            for n in names if n not in infos and n not in failed}
+    return with_cameras(pairs, doc["images"]), doc, {**failed, **lost}
 
 
 def pair_stage(pool, plan: RunPlan, failed_images: dict[str, tuple[str, str]],
