@@ -877,11 +877,7 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
 
 def report_settings(batch_report, pairing: str, mapper: str) -> dict[str, Any]:
     """The settings summary.json records: the batch run's (run.json) plus pairing and mapper."""
-    try:
-        run = json.loads((Path(batch_report.out) / "run.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        run = {}
-    return {"pairing": pairing, "mapper": mapper, **run.get("settings", {})}
+    return {"pairing": pairing, "mapper": mapper, **_run_settings(batch_report.out)}
 
 
 def render_report(rep: ReconstructReport):
