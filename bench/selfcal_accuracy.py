@@ -31,14 +31,16 @@ def _fmt(v: float) -> str:
     return " ".join(f"{x:.9g}" for x in np.asarray(v, np.float64).ravel())
 
 
-def pose_errors(out: Path, pairs) -> list[float | None]:
-    errs = []
-    for p in pairs:
-        f = out / "pairs" / f"{Path(p.name0).stem}_{Path(p.name1).stem}_matches.npz"
-        if not f.is_file():
+def pose_errors(report, pairs) -> list[float | None]:
+    """Pose error (degrees) of every pair of a batch run on ``pairs`` (in that order), None
+    for a failed pair; the result files are the ones the run's records name."""
+    done = {r["pair"]: report.out / r["result"] for r in report.records if r["status"] == "ok"}
+    errs: list[float | None] = []
+    for i, p in enumerate(pairs):
+        if i not in done:
             errs.append(None)
             continue
-        with np.load(f) as z:
+        with np.load(done[i]) as z:
             T = np.asarray(p.T_0to1, np.float64)
             errs.append(pose_error_deg(z["R"], z["t"], T[:3, :3], T[:3, 3]))
     return errs
@@ -73,9 +75,9 @@ def main() -> None:
             pf.write_text("\n".join(lines) + "\n")
             out = a.out / f"{scene}_{mode}"
             t = time.perf_counter()
-            run_batch(pf, out, root=folder, settings=BatchSettings(), workers=a.workers)
-            runs[mode] = (out, time.perf_counter() - t)
-        cams = json.loads((runs["self-calibrated"][0] / "cameras.json").read_text())
+            rep = run_batch(pf, out, root=folder, settings=BatchSettings(), workers=a.workers)
+            runs[mode] = (rep, time.perf_counter() - t)
+        cams = json.loads((runs["self-calibrated"][0].out / "cameras.json").read_text())
         gt_f = {Path(p.name0).name: (p.K0[0][0] + p.K0[1][1]) / 2 for p in pairs}
         gt_f.update({Path(p.name1).name: (p.K1[0][0] + p.K1[1][1]) / 2 for p in pairs})
         ferr = [abs((e["K"][0][0]) / gt_f[n] - 1) * 100 for n, e in cams["images"].items() if "K" in e]
@@ -83,8 +85,8 @@ def main() -> None:
         row = {"scene": scene, "pairs": len(pairs),
                "focal_error_pct": float(np.median(ferr)),
                "sources": sorted({e.get("source") for e in cams["images"].values()})}
-        for mode, (out, secs) in runs.items():
-            errs = pose_errors(out, pairs)
+        for mode, (rep, secs) in runs.items():
+            errs = pose_errors(rep, pairs)
             all_errs[mode] += errs
             row[mode] = {"median_deg": median_or_inf(errs), "auc5": pose_auc(errs, (5,))[0] * 100,
                          "failed": sum(e is None for e in errs), "seconds": secs}

@@ -843,9 +843,10 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
     timings["database"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if sfm_features:
+        run = _run_settings(out / "batch")  # the settings the batch ran with, as batch --colmap
         export = densify(export, images, out / "batch" / "sfm_features", num_features=sfm_features,
-                         max_size=getattr(settings, "max_size", None),
-                         threshold=getattr(settings, "threshold", 1.0), min_inliers=min_inliers)
+                         max_size=run.get("max_size"), threshold=float(run.get("threshold", 1.0)),
+                         min_inliers=min_inliers)
     timings["guided matching"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     db = write_database(export, out / "database.db", calibrated=not intrinsics_estimated,
