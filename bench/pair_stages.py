@@ -6,7 +6,10 @@
 Stages, each the median of --repeat runs in this process, in process CPU time (all threads;
 the steadier figure on a loaded machine) and wall time: load (import torch, the pruner; once,
 measured first), read, SIFT, model-image resize, NN matching, normalisation, the network at the
-pair's N, the robust stage on the kept matches and pose recovery.  ``whole pair`` is
+pair's N, the robust stage on the kept matches and pose recovery.  ``features`` is read + SIFT +
+resize of both images as ``vsmatch pair`` does it, one after the other (--threads OpenCV
+threads; the old way) and side by side (``TwoViewEstimator.features_pair``: one OpenCV thread
+per image); the two must give identical features.  ``whole pair`` is
 ``TwoViewEstimator.estimate`` end to end (fresh feature cache, the model already loaded), which
 is what ``vsmatch pair`` spends after loading.  For the NN matching our exact matcher
 (``features.match_nn``: float32 BLAS distance matrix, argmin, second minimum, mutual check) is
@@ -104,6 +107,19 @@ def main() -> None:
     img1 = F.load_image(p1)
     f0 = stage("sift", lambda: F.detect(img0))
     f1 = F.detect(img1)
+    # Both images' features, as `pair` computes them: one after the other with --threads OpenCV
+    # threads (the old way), and side by side with one OpenCV thread each (TwoViewEstimator).
+    def one_after_other():
+        return [F.FeatureCache(max_size=F.DEFAULT_MAX_SIZE).get(p) for p in (p0, p1)]
+
+    def side_by_side():
+        return TwoViewEstimator(pruner=pruner).features_pair(str(p0), str(p1))
+
+    seq = stage("features, one after the other", one_after_other)
+    par = stage("features, side by side", side_by_side)
+    same_features = all(np.array_equal(a_.features.descriptors, b_.features.descriptors)
+                        and np.array_equal(a_.features.keypoints, b_.features.keypoints)
+                        for a_, b_ in zip(seq, par))
     mi0 = stage("resize", lambda: F.model_image(img0))
     mi1 = F.model_image(img1)
     m = stage("match", lambda: F.match_nn(f0, f1))
@@ -140,11 +156,12 @@ def main() -> None:
                     **{f"{k}_cpu_s": round(c, 3) for k, (_, c) in load.items()}}
     parts = [k for k in rows if k not in ("whole pair", "load")]
     network_cpu = rows["network"]["cpu_s"]
-    rest_cpu = sum(rows[k]["cpu_s"] for k in parts if k not in ("network", "read", "sift", "match"))
-    print(f"{'stage':>11} {'CPU s':>8} {'wall s':>8}   (per pair; {args.threads} threads; load average "
+    rest_cpu = sum(rows[k]["cpu_s"] for k in parts
+                   if k not in ("network", "read", "sift", "match") and not k.startswith("features"))
+    print(f"{'stage':>30} {'CPU s':>8} {'wall s':>8}   (per pair; {args.threads} threads; load average "
           f"{os.getloadavg()[0]:.1f})")
     for k, r in rows.items():
-        print(f"{k:>11} {r['cpu_s']:>8.4f} {r['wall_s']:>8.4f}")
+        print(f"{k:>30} {r['cpu_s']:>8.4f} {r['wall_s']:>8.4f}")
     result = {
         "bench": "pair_stages",
         "pair": f"{tok[0]} {tok[1]}",
@@ -157,6 +174,9 @@ def main() -> None:
         "stages": rows,
         "resize_normalize_robust_pose_cpu_s": round(rest_cpu, 4),
         "network_cpu_s": network_cpu,
+        "features_side_by_side_speedup": round(wall["features, one after the other"]
+                                               / wall["features, side by side"], 2),
+        "features_side_by_side_identical": bool(same_features),
         "nn_ours_s": round(wall["match"], 5),
         "nn_bfmatcher_s": round(t_bf, 5),
         "nn_speedup_vs_bfmatcher": round(t_bf / wall["match"], 2),

@@ -228,3 +228,48 @@ def test_feature_cache_recomputes_corrupt_entries(tmp_path: Path, example_pair: 
 def test_feature_cache_missing_image(tmp_path: Path) -> None:
     with pytest.raises(ImageError, match="not found"):
         F.FeatureCache().get(tmp_path / "missing.jpg")
+
+
+def test_feature_cache_lookup_computes_nothing(tmp_path: Path, example_pair: Path) -> None:
+    cache = F.FeatureCache(tmp_path / "cache")
+    assert cache.lookup(example_pair / "image0.png") is None and cache.misses == 0
+    a = cache.get(example_pair / "image0.png")
+    assert cache.lookup(example_pair / "image0.png") is a and cache.hits == 1
+    with pytest.raises(ImageError, match="not found"):
+        cache.lookup(tmp_path / "missing.jpg")
+
+
+def test_opencv_threads_is_restored() -> None:
+    before = cv2.getNumThreads()
+    with pytest.raises(RuntimeError):
+        with F.opencv_threads(1):
+            assert cv2.getNumThreads() == 1
+            raise RuntimeError
+    assert cv2.getNumThreads() == before
+
+
+def test_pair_features_side_by_side_equal_one_after_the_other(tmp_path: Path, example_pair: Path) -> None:
+    """SIFT on the two images at once (two threads) gives the features of two sequential calls."""
+    from vsmatch.pipeline import TwoViewEstimator
+
+    paths = [example_pair / "image0.png", example_pair / "image1.png"]
+    ref = [F.FeatureCache().get(p) for p in paths]
+    cache = F.FeatureCache(tmp_path / "cache")
+    est = TwoViewEstimator(cache=cache)
+    timings: dict[str, float] = {}
+    got = est.features_pair(*paths, timings)
+    for r, g in zip(ref, got):
+        assert np.array_equal(r.features.keypoints, g.features.keypoints)
+        assert np.array_equal(r.features.descriptors, g.features.descriptors)
+        assert np.array_equal(r.model_image, g.model_image)
+    assert cache.misses == 2 and {"read", "sift", "resize", "features"} <= set(timings)
+    # Arrays, and one cached image beside one array.
+    arrays = [F.load_image(p) for p in paths]
+    got = est.features_pair(arrays[0], paths[1])
+    assert np.array_equal(got[0].features.descriptors, ref[0].features.descriptors)
+    assert got[1] is cache.lookup(paths[1])
+    # The first image's error comes first, whatever the second image is.
+    with pytest.raises(ImageError, match="not found"):
+        est.features_pair(tmp_path / "missing.jpg", tmp_path / "also-missing.jpg")
+    with pytest.raises(ImageError, match="not found"):
+        est.features_pair(arrays[0], tmp_path / "missing.jpg")

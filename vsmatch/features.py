@@ -16,9 +16,11 @@ stay the user's. The network's 160x120 visual input is always made from the full
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import tempfile
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -236,6 +238,17 @@ def detection_scale(size: tuple[int, int], max_size: int) -> tuple[int, int] | N
     return max(1, int(round(w * s))), max(1, int(round(h * s)))
 
 
+@contextlib.contextmanager
+def opencv_threads(n: int):
+    """OpenCV's (process-wide) thread count set to ``n`` inside the block, restored after."""
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(n)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
+
+
 def detect(img_rgb: np.ndarray, num_features: int = SIFT_NUM_FEATURES, max_size: int = 0) -> Features:
     """SIFT on an RGB uint8 image -> Features with N ≤ num_features.
 
@@ -400,6 +413,7 @@ class FeatureCache:
         self._mem: OrderedDict[str, ImageFeatures] = OrderedDict()
         self.hits = 0
         self.misses = 0
+        self._lock = threading.Lock()
 
     def _key(self, p: Path) -> str:
         st = p.stat()
@@ -409,34 +423,58 @@ class FeatureCache:
             parts.append(f"max_size={self.max_size}")
         return hashlib.sha1("\0".join(parts).encode()).hexdigest()
 
+    def lookup(self, path: str | os.PathLike) -> ImageFeatures | None:
+        """The cached ImageFeatures of ``path`` (memory, then disk), or None; computes nothing.
+
+        Raises ImageError like load_image when there is no such file.
+        """
+        return self._cached(self._key_of(path))
+
     def get(self, path: str | os.PathLike,
             timings: dict[str, float] | None = None) -> ImageFeatures:
         """ImageFeatures of the image at ``path`` (raises ImageError like load_image).
 
         With ``timings``, the seconds spent reading, detecting and resizing are added to its
         "read", "sift" and "resize" entries (nothing when the features came from the cache).
+        Safe to call from several threads at once (``TwoViewEstimator`` runs SIFT on the two
+        images of a pair side by side).
         """
+        key = self._key_of(path)
+        item = self._cached(key)
+        if item is None:
+            item = _extract_timed(Path(path), self.num_features, self.max_size,
+                                  timings if timings is not None else {})
+            self._save_disk(key, item)
+            self._remember(key, item, hit=False)
+        return item
+
+    def _key_of(self, path: str | os.PathLike) -> str:
         p = Path(path)
         if not p.is_file():
             load_image(p)  # raises the right ImageError
-        key = self._key(p)
-        item = self._mem.get(key)
-        if item is not None:
-            self._mem.move_to_end(key)
-            self.hits += 1
-            return item
+        return self._key(p)
+
+    def _cached(self, key: str) -> ImageFeatures | None:
+        with self._lock:
+            item = self._mem.get(key)
+            if item is not None:
+                self._mem.move_to_end(key)
+                self.hits += 1
+                return item
         item = self._load_disk(key)
-        if item is None:
-            self.misses += 1
-            item = _extract_timed(p, self.num_features, self.max_size,
-                                  timings if timings is not None else {})
-            self._save_disk(key, item)
-        else:
-            self.hits += 1
-        self._mem[key] = item
-        while len(self._mem) > self.max_items:
-            self._mem.popitem(last=False)
+        if item is not None:
+            self._remember(key, item, hit=True)
         return item
+
+    def _remember(self, key: str, item: ImageFeatures, hit: bool) -> None:
+        with self._lock:
+            if hit:
+                self.hits += 1
+            else:
+                self.misses += 1
+            self._mem[key] = item
+            while len(self._mem) > self.max_items:
+                self._mem.popitem(last=False)
 
     def _file(self, key: str) -> Path | None:
         return None if self.directory is None else self.directory / f"{key}.npz"

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -46,6 +47,7 @@ from vsmatch.features import (
     Matches,
     extract,
     match_nn,
+    opencv_threads,
     to_rgb_uint8,
 )
 from vsmatch.geometry import pose_from_essential
@@ -516,6 +518,35 @@ class TwoViewEstimator:
         with _Timer(t, "sift"):
             return extract(to_rgb_uint8(img), self.num_features, self.max_size)
 
+    def features_pair(self, img0: Any, img1: Any,
+                      timings: dict[str, float] | None = None) -> tuple[ImageFeatures, ImageFeatures]:
+        """ImageFeatures of both images; SIFT runs on the two side by side when both need it.
+
+        OpenCV's SIFT parallelises poorly inside one image: on 2 cores, the two 1536x1024
+        images of a Strecha pair took 0.48 s one after the other with 2 OpenCV threads and
+        0.37 s side by side with one OpenCV thread each (docs/benchmarks.md). ``timings`` gets
+        the per-image stages summed ("read", "sift", "resize") and the wall time of both
+        images together ("features"). An error of image 0 is raised before one of image 1.
+        """
+        t = {} if timings is None else timings
+        t0 = time.perf_counter()
+        imgs = (img0, img1)
+        done = [self.cache.lookup(img) if isinstance(img, (str, os.PathLike)) else None for img in imgs]
+        todo = [i for i, item in enumerate(done) if item is None]
+        if len(todo) == 2 and (os.cpu_count() or 1) >= 2:
+            t1: dict[str, float] = {}
+            with opencv_threads(1), ThreadPoolExecutor(1) as pool:
+                later = pool.submit(self.features, img1, t1)
+                done[0] = self.features(img0, t)
+                done[1] = later.result()
+            for k, v in t1.items():
+                t[k] = t.get(k, 0.0) + v
+        else:
+            for i in todo:
+                done[i] = self.features(imgs[i], t)
+        t["features"] = t.get("features", 0.0) + time.perf_counter() - t0
+        return done[0], done[1]
+
     def estimate(self, img0: Any, img1: Any, K0: CameraLike | None = None,
                  K1: CameraLike | None = None, method: str | None = None,
                  use_exif: bool = True) -> PoseResult:
@@ -531,8 +562,7 @@ class TwoViewEstimator:
         timings: dict[str, float] = {}
         cam0 = as_camera(K0) if K0 is not None else None
         cam1 = as_camera(K1) if K1 is not None else cam0
-        f0 = self.features(img0, timings)
-        f1 = self.features(img1, timings)
+        f0, f1 = self.features_pair(img0, img1, timings)
         if cam0 is not None:
             _check_size(cam0, f0.image_size, 0)
         if cam1 is not None:

@@ -104,8 +104,8 @@ def instance_norm(
     if scale is not None:
         a = a * scale
     if not torch.is_grad_enabled() or not d.requires_grad:
-        d = d.mul_(a)  # d is our own temporary: reuse its memory
-        return d if shift is None else d.add_(shift)
+        # d is our own temporary: reuse its memory; one fused pass for the affine step.
+        return d.mul_(a) if shift is None else torch.addcmul(shift, d, a, out=d)
     return d * a if shift is None else torch.addcmul(shift, d, a)
 
 
