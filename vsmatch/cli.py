@@ -41,13 +41,13 @@ def main() -> None:
 
 
 def _write_json(path: Path, obj: dict) -> None:
-    from vsmatch.viz import write_bytes_atomic
+    from vsmatch.files import write_bytes_atomic
 
     write_bytes_atomic(path, (json.dumps(obj, indent=1) + "\n").encode())
 
 
 def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    from vsmatch.viz import write_bytes_atomic
+    from vsmatch.files import write_bytes_atomic
 
     buf = io.BytesIO()
     np.savez(buf, **arrays)

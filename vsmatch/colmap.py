@@ -609,7 +609,7 @@ def camera_table_from_model(model_dir: str | Path, dest_dir: str | Path) -> Path
     """Write the model's intrinsics as COLMAP text (``cameras.txt`` + ``images.txt``) into
     ``dest_dir`` and return the cameras.txt path, which every ``--cameras`` option reads
     (``camera.load_camera_table``). Camera models: those camera.py supports."""
-    from vsmatch.viz import write_bytes_atomic
+    from vsmatch.files import write_bytes_atomic
 
     rec = _load_reconstruction(model_dir)
     cams, ims = _camera_lines(rec)
@@ -780,7 +780,7 @@ class ReconstructReport:
 
 
 def write_summary(report: ReconstructReport) -> Path:
-    from vsmatch.viz import write_bytes_atomic
+    from vsmatch.files import write_bytes_atomic
 
     path = report.out / "summary.json"
     write_bytes_atomic(path, (json.dumps(report.as_dict(), indent=1, allow_nan=False) + "\n").encode())

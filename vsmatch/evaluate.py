@@ -554,7 +554,7 @@ def _jsonable(obj: Any) -> Any:
 
 def write_report(report: dict[str, Any], path: str | Path) -> None:
     """Write strict JSON atomically (the project's temp-file-and-rename writer)."""
-    from vsmatch.viz import write_bytes_atomic
+    from vsmatch.files import write_bytes_atomic
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from vsmatch.errors import VsmatchError
+from vsmatch.files import write_bytes_atomic
 
 RED = (230, 30, 30)  # RGB
 
@@ -130,30 +130,3 @@ def save_image(path: str | os.PathLike, img_rgb: np.ndarray) -> None:
     if not ok:
         raise VsmatchError(f"cannot encode an image as {ext}: {p}")
     write_bytes_atomic(p, buf.tobytes())
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temp file in the same folder and os.replace."""
-    p = Path(path)
-    try:
-        fd, tmp = tempfile.mkstemp(dir=p.parent if str(p.parent) else ".", prefix=f".{p.name}.",
-                                   suffix=".tmp")
-    except OSError as exc:
-        raise VsmatchError(f"cannot write {p}: {exc.strerror or exc}") from None
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; outputs get normal permissions
-        os.replace(tmp, p)
-    except OSError as exc:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise VsmatchError(f"cannot write {p}: {exc.strerror or exc}") from None

@@ -57,7 +57,7 @@ class Layout:
 
 
 def write_atomic(path: Path, data: bytes) -> None:
-    from vsmatch.viz import write_bytes_atomic  # temp file in the same folder, then rename
+    from vsmatch.files import write_bytes_atomic  # temp file in the same folder, then rename
 
     write_bytes_atomic(path, data)
 

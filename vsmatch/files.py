@@ -1,0 +1,57 @@
+"""Writing outputs atomically: a temp file in the destination's folder, then ``os.replace``.
+
+Every file vsmatch writes for a user (results, JSON reports, drawings, COLMAP text files) goes
+through :func:`write_bytes_atomic`, so a killed run never leaves a half-written file behind.
+"""
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+from pathlib import Path
+
+from vsmatch.errors import VsmatchError
+
+__all__ = ["write_bytes_atomic", "current_umask"]
+
+
+def current_umask() -> int:
+    """The process umask, read without changing it where the OS allows.
+
+    ``os.umask`` can only be read by setting it, and a file another thread creates in between
+    would get the temporary mask; Linux shows it in /proc/self/status instead.
+    """
+    try:
+        m = re.search(r"^Umask:\s*([0-7]+)", Path("/proc/self/status").read_text(), re.M)
+        if m:
+            return int(m.group(1), 8)
+    except OSError:
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temp file in the same folder and os.replace.
+
+    The file gets the permissions a plain ``open(path, "wb")`` would give (0666 less the
+    umask; mkstemp alone makes 0600). VsmatchError names the path when it cannot be written.
+    """
+    p = Path(path)
+    try:
+        fd, tmp = tempfile.mkstemp(dir=p.parent if str(p.parent) else ".", prefix=f".{p.name}.",
+                                   suffix=".tmp")
+    except OSError as exc:
+        raise VsmatchError(f"cannot write {p}: {exc.strerror or exc}") from None
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.chmod(tmp, 0o666 & ~current_umask())
+        os.replace(tmp, p)
+    except OSError as exc:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise VsmatchError(f"cannot write {p}: {exc.strerror or exc}") from None
