@@ -318,12 +318,12 @@ def run_batch(
                 pair_stage(pool, plan, failed_images, layout, bar)
             workers = pool.workers
             executor = pool.description
-        if cams_doc is not None:
-            intr.source = summary_of(cams_doc)
+        # What summary.json says the cameras came from: the calibration when there was one.
+        camera_source = summary_of(cams_doc) if cams_doc is not None else intr.source
         # The finished records, in pair order: what a whole-run export would start from.
         report = BatchReport([r for r in plan.records if r is not None],
                              {n: r for n, (r, _) in failed_images.items()}, layout.out,
                              time.perf_counter() - t_start,
                              computed=len(plan.pending), resumed=plan.resumed)
-        write_summary(report, layout, settings, desc, intr.source, workers, executor)
+        write_summary(report, layout, settings, desc, camera_source, workers, executor)
     return report
