@@ -1,7 +1,8 @@
 """Writing outputs atomically: a temp file in the destination's folder, then ``os.replace``.
 
-Every file vsmatch writes for a user (results, JSON reports, drawings, COLMAP text files) goes
-through :func:`write_bytes_atomic`, so a killed run never leaves a half-written file behind.
+Results (.npz, JSON), reports, drawings and COLMAP text files go through
+:func:`write_bytes_atomic`, so a killed run never leaves a half-written file behind (the ONNX
+export and the COLMAP database write their own temp files the same way).
 """
 from __future__ import annotations
 
