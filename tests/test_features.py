@@ -240,9 +240,11 @@ def test_feature_cache_lookup_computes_nothing(tmp_path: Path, example_pair: Pat
 
 
 def test_opencv_threads_is_restored() -> None:
+    from vsmatch.parallel import fixed_opencv_threads
+
     before = cv2.getNumThreads()
     with pytest.raises(RuntimeError):
-        with F.opencv_threads(1):
+        with fixed_opencv_threads(1):
             assert cv2.getNumThreads() == 1
             raise RuntimeError
     assert cv2.getNumThreads() == before

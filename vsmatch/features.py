@@ -16,7 +16,6 @@ stay the user's. The network's 160x120 visual input is always made from the full
 """
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import os
 import tempfile
@@ -236,17 +235,6 @@ def detection_scale(size: tuple[int, int], max_size: int) -> tuple[int, int] | N
         return None
     s = max_size / max(w, h)
     return max(1, int(round(w * s))), max(1, int(round(h * s)))
-
-
-@contextlib.contextmanager
-def opencv_threads(n: int):
-    """OpenCV's (process-wide) thread count set to ``n`` inside the block, restored after."""
-    before = cv2.getNumThreads()
-    cv2.setNumThreads(n)
-    try:
-        yield
-    finally:
-        cv2.setNumThreads(before)
 
 
 def detect(img_rgb: np.ndarray, num_features: int = SIFT_NUM_FEATURES, max_size: int = 0) -> Features:

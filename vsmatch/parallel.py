@@ -99,6 +99,19 @@ def fixed_torch_threads(threads: int) -> Iterator[None]:
         torch.set_num_threads(restore)
 
 
+@contextlib.contextmanager
+def fixed_opencv_threads(threads: int) -> Iterator[None]:
+    """OpenCV's (process-wide) thread count set to ``threads`` inside, restored after."""
+    import cv2
+
+    restore = cv2.getNumThreads()
+    cv2.setNumThreads(threads)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(restore)
+
+
 def _portable(exc: BaseException) -> BaseException:
     """An exception that survives pickling back to the parent with its message intact."""
     known = as_known(exc)

@@ -47,7 +47,6 @@ from vsmatch.features import (
     Matches,
     extract,
     match_nn,
-    opencv_threads,
     to_rgb_uint8,
 )
 from vsmatch.geometry import pose_from_essential
@@ -534,8 +533,10 @@ class TwoViewEstimator:
         done = [self.cache.lookup(img) if isinstance(img, (str, os.PathLike)) else None for img in imgs]
         todo = [i for i, item in enumerate(done) if item is None]
         if len(todo) == 2 and (os.cpu_count() or 1) >= 2:
+            from vsmatch.parallel import fixed_opencv_threads  # (asyncio & co. only when used)
+
             t1: dict[str, float] = {}
-            with opencv_threads(1), ThreadPoolExecutor(1) as pool:
+            with fixed_opencv_threads(1), ThreadPoolExecutor(1) as pool:
                 later = pool.submit(self.features, img1, t1)
                 done[0] = self.features(img0, t)
                 done[1] = later.result()
