@@ -521,9 +521,10 @@ class TwoViewEstimator:
                       timings: dict[str, float] | None = None) -> tuple[ImageFeatures, ImageFeatures]:
         """ImageFeatures of both images; SIFT runs on the two side by side when both need it.
 
-        OpenCV's SIFT parallelises poorly inside one image: on 2 cores, the two 1536x1024
-        images of a Strecha pair took 0.48 s one after the other with 2 OpenCV threads and
-        0.37 s side by side with one OpenCV thread each (docs/benchmarks.md). ``timings`` gets
+        OpenCV's SIFT splits one image over two threads only partly: on 2 cores, the two
+        1536x1024 images of a Strecha pair took 0.48 s one after the other with 2 OpenCV threads
+        and 0.41 s side by side with one OpenCV thread each (``bench/pair_stages.py``,
+        docs/benchmarks.md). ``timings`` gets
         the per-image stages summed ("read", "sift", "resize") and the wall time of both
         images together ("features"). An error of image 0 is raised before one of image 1.
         """
