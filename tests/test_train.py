@@ -181,3 +181,24 @@ def test_side_input_run_from_init_weights_and_snapshot_resume(tiny_cache, tmp_pa
     assert st["lr_warm_from"] == 2
     with pytest.raises(InputError, match="not a training snapshot"):
         train(_cfg(tiny_cache, tmp_path / "c", steps=3), resume_from=str(init))
+
+
+def test_cosine_schedule_and_essential_weight_in_a_run(tiny_cache, tmp_path):
+    """--lr-schedule cosine: the lr of optimiser step s is lr * (1 + cos(pi s / steps)) / 2,
+    a pure function of the step (so a resumed run follows the same curve);
+    --essential-weight reaches the loss."""
+    from vsmatch.train import Trainer, scheduled_lr
+
+    assert scheduled_lr(1e-3, 0, 4, "cosine") == pytest.approx(1e-3)
+    assert scheduled_lr(1e-3, 2, 4, "cosine") == pytest.approx(5e-4)
+    assert scheduled_lr(1e-3, 4, 4, "cosine") == pytest.approx(0.0)
+    assert scheduled_lr(1e-3, 3, 4, "constant") == 1e-3
+    cfg = _cfg(tiny_cache, tmp_path / "cos", steps=4, lr=1e-3, lr_schedule="cosine",
+               essential_weight=2.0, essential_warmup=0)
+    assert Trainer(cfg).loss_fn.cfg.loss_essential == 2.0
+    train(cfg)
+    rows = _rows(tmp_path / "cos" / "log.csv")  # row k logs step k + 1 with the lr it used
+    want = [1e-3 * 0.5 * (1 + np.cos(np.pi * s / 4)) for s in range(4)]
+    assert [float(r["lr"]) for r in rows] == pytest.approx(want)
+    with pytest.raises(InputError, match="schedule"):
+        Trainer(_cfg(tiny_cache, tmp_path / "bad", lr_schedule="step"))

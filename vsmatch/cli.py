@@ -398,6 +398,11 @@ def dataset_build_shared(data_root: Path, out_dir: Path, cache_dir: Path | None,
 @click.option("--lr", default=None, type=float, help="Default: 1e-3 * global batch / 32 (official).")
 @click.option("--essential-warmup", default=None, type=int,
               help="Real steps before the essential loss is on (default: 20%% of --steps).")
+@click.option("--essential-weight", default=0.5, show_default=True, type=float,
+              help="Weight of the essential loss (official 0.5).")
+@click.option("--lr-schedule", type=click.Choice(["constant", "cosine"]), default="constant",
+              show_default=True,
+              help="constant (official) or cosine: half a cosine from --lr at step 0 to 0 at --steps.")
 @click.option("--val-every", default=250, show_default=True, type=int)
 @click.option("--val-pairs", default=40, show_default=True, type=int, help="Per source; 0 = all.")
 @click.option("--save-every", default=50, show_default=True, type=int)
@@ -421,7 +426,8 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
               val_every: int, val_pairs: int, save_every: int, seed: int, device: str,
               max_minutes: float | None, threads: int | None, variant: str,
               image_root: str | None, side_inputs: str, init_weights: str | None,
-              select: str, resume_from: Path | None, lr_warmup: int) -> None:
+              select: str, resume_from: Path | None, lr_warmup: int, essential_weight: float,
+              lr_schedule: str) -> None:
     """Train VSFormer (single process, or under torchrun for DDP)."""
     from rich.console import Console
 
@@ -434,7 +440,8 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
         save_every=save_every, seed=seed, device=device, max_minutes=max_minutes,
         threads=threads, variant=variant, image_root=image_root,
         side_inputs=[n.strip() for n in side_inputs.split(",") if n.strip()], init=init_weights,
-        select=select, lr_warmup=lr_warmup,
+        select=select, lr_warmup=lr_warmup, essential_weight=essential_weight,
+        lr_schedule=lr_schedule,
     )
     summary = train(cfg, resume=resume, console=Console(stderr=True),
                     resume_from=None if resume_from is None else str(resume_from))

@@ -3,7 +3,8 @@
 Recipe (official unless stated, reference §1.3, §4, §5.5):
 
 * Adam, ``lr = 1e-3 * global_batch / 32`` (global batch = per-process batch x world size), no
-  weight decay, no schedule, no clipping.
+  weight decay, no schedule, no clipping. Options beyond the official recipe: a cosine decay
+  of the lr to 0 at the last step (``lr_schedule="cosine"``), another essential weight.
 * Loss: :class:`vsmatch.model.loss.MatchLoss` (classification 1.0 + essential 0.5); the essential
   term switches on after ``essential_warmup`` **real** optimiser steps (the official counter is
   buggy, see the loss module); default warm-up: 20 % of the planned steps.
@@ -51,13 +52,14 @@ from vsmatch.errors import InputError, VsmatchError
 from vsmatch.model.loss import LossConfig, MatchLoss
 
 __all__ = ["TrainConfig", "Trainer", "open_source", "DataStream", "collate", "train", "validate",
-           "save_weights", "save_snapshot", "load_state", "parameter_digest"]
+           "save_weights", "save_snapshot", "load_state", "parameter_digest", "scheduled_lr"]
 
 VAL_INLIER_TH = 3e-5  # official AUC-path inlier mask on y_hat (config.thr)
 # What picks best.safetensors: the network's own E ("e_hat", the official criterion) or PoseLib
 # on the matches the network keeps ("kept_poselib", what the default method vsformer+poselib
 # does; 1 px, the default threshold).
 VAL_SELECT = ("e_hat", "kept_poselib")
+LR_SCHEDULES = ("constant", "cosine")
 LOG_FIELDS = ["step", "epoch", "wall_s", "ms_step", "lr", "n_points", "total", "cls",
               "cls0", "cls1", "cls2", "cls3", "cls4", "ess", "ess_on", "skipped"]
 
@@ -92,6 +94,8 @@ class TrainConfig:
     init: str | None = None  # weights to start from (side-input columns added as zeros)
     select: str = "e_hat"  # validation figure that picks best.safetensors (VAL_SELECT)
     lr_warmup: int = 100  # steps of linear lr warm-up after a --resume-from snapshot
+    lr_schedule: str = "constant"  # LR_SCHEDULES: constant (official) or cosine decay to 0 at `steps`
+    essential_weight: float = 0.5  # weight of the essential term (official 0.5)
 
     def resolved_lr(self, world: int) -> float:
         return self.lr if self.lr is not None else 1e-3 * self.batch * world / 32
@@ -100,6 +104,18 @@ class TrainConfig:
         if self.essential_warmup is not None:
             return int(self.essential_warmup)
         return int(round(0.2 * self.steps))
+
+
+def scheduled_lr(base: float, step: int, steps: int, schedule: str) -> float:
+    """The learning rate of optimiser step ``step`` of ``steps``: ``constant`` (the official
+    trainer) or ``cosine``, half a cosine from ``base`` at step 0 to 0 at ``steps``. A pure
+    function of the step, so a resumed run follows the same curve."""
+    if schedule == "constant":
+        return base
+    if schedule == "cosine":
+        frac = min(max(step / max(steps, 1), 0.0), 1.0)
+        return base * 0.5 * (1.0 + math.cos(math.pi * frac))
+    raise InputError(f"unknown learning-rate schedule {schedule!r} (choose from {', '.join(LR_SCHEDULES)})")
 
 
 # ----------------------------------------------------------------------------- data
@@ -478,9 +494,11 @@ class Trainer:
         self.net = _build_network(cfg, self.device)
         self.side_inputs = self.net.config.side_inputs
         self.lr = cfg.resolved_lr(self.world)
+        scheduled_lr(self.lr, 0, cfg.steps, cfg.lr_schedule)  # an unknown schedule fails here, not mid-run
         self.opt = torch.optim.Adam(self.net.parameters(), lr=self.lr, weight_decay=0.0)
         self.warmup = cfg.resolved_warmup()
-        self.loss_fn = MatchLoss(LossConfig(essential_warmup=self.warmup))
+        self.loss_fn = MatchLoss(LossConfig(essential_warmup=self.warmup,
+                                            loss_essential=cfg.essential_weight))
         self.step = 0
         self.best = {"auc5": -1.0, "step": -1}
         self.wall_before = 0.0
@@ -558,11 +576,12 @@ class Trainer:
     # ------------------------------------------------------------------ one step
 
     def current_lr(self) -> float:
-        """The base lr, ramped linearly over ``lr_warmup`` steps after a snapshot resume
-        (the Adam moments start again from zero there)."""
+        """The scheduled lr (:func:`scheduled_lr`), ramped linearly over ``lr_warmup`` steps
+        after a snapshot resume (the Adam moments start again from zero there)."""
+        lr = scheduled_lr(self.lr, self.step, self.cfg.steps, self.cfg.lr_schedule)
         if self.lr_warm_from is None or self.cfg.lr_warmup <= 0:
-            return self.lr
-        return self.lr * min(1.0, (self.step - self.lr_warm_from + 1) / self.cfg.lr_warmup)
+            return lr
+        return lr * min(1.0, (self.step - self.lr_warm_from + 1) / self.cfg.lr_warmup)
 
     def train_step(self) -> tuple[dict[str, float], int, int]:
         """One optimiser step on the deterministic batch of ``self.step``.
