@@ -7,9 +7,10 @@ Stages, each the median of --repeat runs in this process, in process CPU time (a
 the steadier figure on a loaded machine) and wall time: load (import torch, the pruner; once,
 measured first), read, SIFT, model-image resize, NN matching, normalisation, the network at the
 pair's N, the robust stage on the kept matches and pose recovery.  ``features`` is read + SIFT +
-resize of both images as ``vsmatch pair`` does it, one after the other (--threads OpenCV
-threads; the old way) and side by side (``TwoViewEstimator.features_pair``: one OpenCV thread
-per image); the two must give identical features.  ``whole pair`` is
+resize of both images through ``TwoViewEstimator.features_pair``, one after the other
+(--threads OpenCV threads) and side by side (one OpenCV thread per image); the two must give
+identical features, and the bench says which was faster beside the schedule
+``features.sift_schedule`` picks for this CPU.  ``whole pair`` is
 ``TwoViewEstimator.estimate`` end to end (fresh feature cache, the model already loaded), which
 is what ``vsmatch pair`` spends after loading.  For the NN matching our exact matcher
 (``features.match_nn``: float32 BLAS distance matrix, argmin, second minimum, mutual check) is
@@ -107,13 +108,13 @@ def main() -> None:
     img1 = F.load_image(p1)
     f0 = stage("sift", lambda: F.detect(img0))
     f1 = F.detect(img1)
-    # Both images' features, as `pair` computes them: one after the other with --threads OpenCV
-    # threads (the old way), and side by side with one OpenCV thread each (TwoViewEstimator).
+    # Both images' features, as `pair` computes them (fresh cache each time): one after the
+    # other with --threads OpenCV threads, and side by side with one OpenCV thread each.
     def one_after_other():
-        return [F.FeatureCache(max_size=F.DEFAULT_MAX_SIZE).get(p) for p in (p0, p1)]
+        return TwoViewEstimator(pruner=pruner, sift_side_by_side=False).features_pair(str(p0), str(p1))
 
     def side_by_side():
-        return TwoViewEstimator(pruner=pruner).features_pair(str(p0), str(p1))
+        return TwoViewEstimator(pruner=pruner, sift_side_by_side=True).features_pair(str(p0), str(p1))
 
     seq = stage("features, one after the other", one_after_other)
     par = stage("features, side by side", side_by_side)
@@ -162,6 +163,11 @@ def main() -> None:
           f"{os.getloadavg()[0]:.1f})")
     for k, r in rows.items():
         print(f"{k:>30} {r['cpu_s']:>8.4f} {r['wall_s']:>8.4f}")
+    chosen, reason = F.sift_schedule()
+    faster = wall["features, side by side"] < wall["features, one after the other"]
+    print(f"SIFT schedule for this CPU: {reason}; measured faster here: "
+          f"{'side by side' if faster else 'one after the other'}"
+          f"{'' if faster == chosen else ' (the table disagrees: see features.SIFT_SIDE_BY_SIDE)'}")
     result = {
         "bench": "pair_stages",
         "pair": f"{tok[0]} {tok[1]}",
@@ -177,6 +183,7 @@ def main() -> None:
         "features_side_by_side_speedup": round(wall["features, one after the other"]
                                                / wall["features, side by side"], 2),
         "features_side_by_side_identical": bool(same_features),
+        "sift_schedule": {"side_by_side": chosen, "reason": reason, "measured_side_by_side_faster": faster},
         "nn_ours_s": round(wall["match"], 5),
         "nn_bfmatcher_s": round(t_bf, 5),
         "nn_speedup_vs_bfmatcher": round(t_bf / wall["match"], 2),

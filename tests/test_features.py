@@ -250,14 +250,18 @@ def test_opencv_threads_is_restored() -> None:
     assert cv2.getNumThreads() == before
 
 
-def test_pair_features_side_by_side_equal_one_after_the_other(tmp_path: Path, example_pair: Path) -> None:
-    """SIFT on the two images at once (two threads) gives the features of two sequential calls."""
+@pytest.mark.parametrize("side_by_side", [True, False])
+def test_pair_features_side_by_side_equal_one_after_the_other(tmp_path: Path, example_pair: Path,
+                                                              side_by_side: bool) -> None:
+    """SIFT on the two images at once (two threads) or one after the other gives the features
+    of two separate calls."""
     from vsmatch.pipeline import TwoViewEstimator
 
     paths = [example_pair / "image0.png", example_pair / "image1.png"]
     ref = [F.FeatureCache().get(p) for p in paths]
     cache = F.FeatureCache(tmp_path / "cache")
-    est = TwoViewEstimator(cache=cache)
+    est = TwoViewEstimator(cache=cache, sift_side_by_side=side_by_side)
+    assert est.sift_side_by_side is side_by_side
     timings: dict[str, float] = {}
     got = est.features_pair(*paths, timings)
     for r, g in zip(ref, got):
@@ -275,3 +279,33 @@ def test_pair_features_side_by_side_equal_one_after_the_other(tmp_path: Path, ex
         est.features_pair(tmp_path / "missing.jpg", tmp_path / "also-missing.jpg")
     with pytest.raises(ImageError, match="not found"):
         est.features_pair(arrays[0], tmp_path / "missing.jpg")
+
+
+AMD_CPUINFO = """processor\t: 0
+vendor_id\t: AuthenticAMD
+cpu family\t: 25
+model\t\t: 1
+model name\t: AMD EPYC
+
+processor\t: 1
+vendor_id\t: GenuineIntel
+cpu family\t: 6
+model\t\t: 167
+"""
+
+
+def test_sift_schedule_by_cpu() -> None:
+    """The pair's SIFT schedule follows the CPU measurements table; unknown CPUs and single
+    CPUs run one image after the other (OpenCV's threads)."""
+    assert F.cpu_identity(AMD_CPUINFO) == ("AuthenticAMD", 25, 1)  # the first processor only
+    assert F.cpu_identity("flags\t: avx2\n") is None
+    assert F.sift_schedule(("AuthenticAMD", 25, 1), cpus=2)[0] is False
+    ok, why = F.sift_schedule(("GenuineIntel", 6, 167), cpus=2)
+    assert ok is True and "measured: side by side" in why
+    ok, why = F.sift_schedule(("GenuineIntel", 6, 999), cpus=2)
+    assert ok is False and "not measured" in why
+    assert F.sift_schedule(("GenuineIntel", 6, 167), cpus=1) == (False, "one CPU: one after the other")
+    from vsmatch.pipeline import TwoViewEstimator
+
+    est = TwoViewEstimator()
+    assert (est.sift_side_by_side, est.sift_schedule_reason) == F.sift_schedule()

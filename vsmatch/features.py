@@ -270,6 +270,58 @@ def detect(img_rgb: np.ndarray, num_features: int = SIFT_NUM_FEATURES, max_size:
 # ----------------------------------------------------------------------------- matching
 
 
+# A pair's two SIFT runs: side by side (one OpenCV thread each) or one after the other (OpenCV's
+# own threads), by CPU (vendor, family, model) as ``bench/pair_stages.py`` measured them on a
+# 1536x1024 pair with 2 cores (docs/benchmarks.md). Which wins belongs to the machine: OpenCV
+# split one image over the Intel Xeon's two threads only partly, while on the AMD EPYC it split
+# it well (0.62 -> 0.32 s) and two image pyramids at once ran slower than one after the other.
+SIFT_SIDE_BY_SIDE = {
+    ("GenuineIntel", 6, 167): True,  # side by side 0.41 s, one after the other 0.48 s
+    ("AuthenticAMD", 25, 1): False,  # side by side 0.88 s, one after the other 0.72 s
+}
+
+
+def cpu_identity(cpuinfo: str | None = None) -> tuple[str, int, int] | None:
+    """(vendor_id, cpu family, model) of the first processor in /proc/cpuinfo, or None."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return None
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        if not line.strip():
+            if fields:
+                break  # the first processor's block is enough
+            continue
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    try:
+        return fields["vendor_id"], int(fields["cpu family"]), int(fields["model"])
+    except (KeyError, ValueError):
+        return None
+
+
+def sift_schedule(identity: tuple[str, int, int] | None = None,
+                      cpus: int | None = None) -> tuple[bool, str]:
+    """Whether a pair's two SIFT runs go side by side here, and why (for reports).
+
+    Only on two or more CPUs of a kind measured to gain from it (``SIFT_SIDE_BY_SIDE``); any
+    other CPU runs them one after the other with OpenCV's threads, which is never far behind
+    (0.48 against 0.41 s where side by side won).
+    """
+    if ((os.cpu_count() or 1) if cpus is None else cpus) < 2:
+        return False, "one CPU: one after the other"
+    ident = cpu_identity() if identity is None else identity
+    if ident is None:
+        return False, "CPU unknown: one after the other (OpenCV's threads)"
+    name = f"{ident[0]} family {ident[1]} model {ident[2]}"
+    known = SIFT_SIDE_BY_SIDE.get(ident)
+    if known is None:
+        return False, f"{name} not measured: one after the other (OpenCV's threads)"
+    return known, f"{name} measured: " + ("side by side" if known else "one after the other (OpenCV's threads)")
+
+
 def _squared_distances(d0: np.ndarray, d1: np.ndarray) -> np.ndarray:
     """(N0, N1) squared L2 distances, exact for OpenCV SIFT descriptors.
 

@@ -47,6 +47,7 @@ from vsmatch.features import (
     Matches,
     extract,
     match_nn,
+    sift_schedule,
     to_rgb_uint8,
 )
 from vsmatch.geometry import pose_from_essential
@@ -471,7 +472,9 @@ class TwoViewEstimator:
     Images are file paths or arrays ((H, W, 3) uint8 **RGB**, or grey); intrinsics are
     Camera objects, (3, 3) arrays or intrinsics files. ``max_size``: SIFT runs on images
     shrunk to this longer side (``features.DEFAULT_MAX_SIZE``; 0 = full size); keypoints and
-    intrinsics stay in the original pixels.
+    intrinsics stay in the original pixels. ``sift_side_by_side``: the two images of a pair
+    go through SIFT at once (one OpenCV thread each) or one after the other; None chooses by
+    the CPU (``features.sift_schedule``).
     """
 
     def __init__(
@@ -489,8 +492,15 @@ class TwoViewEstimator:
         pruner: Any = None,
         max_size: int = DEFAULT_MAX_SIZE,
         precision: str = "auto",
+        sift_side_by_side: bool | None = None,
     ) -> None:
         parse_method(method)
+        # None: as measured for this CPU (features.sift_schedule); the reason is kept for reports.
+        if sift_side_by_side is None:
+            self.sift_side_by_side, self.sift_schedule_reason = sift_schedule()
+        else:
+            self.sift_side_by_side = bool(sift_side_by_side)
+            self.sift_schedule_reason = "set by the caller"
         self.precision = precision  # the network's arithmetic (vsmatch.runtime.precision)
         self.method = str(method).strip().lower()
         self.weights, self.backend, self.device, self.onnx = weights, backend, device, onnx
@@ -519,21 +529,20 @@ class TwoViewEstimator:
 
     def features_pair(self, img0: Any, img1: Any,
                       timings: dict[str, float] | None = None) -> tuple[ImageFeatures, ImageFeatures]:
-        """ImageFeatures of both images; SIFT runs on the two side by side when both need it.
-
-        OpenCV's SIFT splits one image over two threads only partly: on 2 cores, the two
-        1536x1024 images of a Strecha pair took 0.48 s one after the other with 2 OpenCV threads
-        and 0.41 s side by side with one OpenCV thread each (``bench/pair_stages.py``,
-        docs/benchmarks.md). ``timings`` gets
-        the per-image stages summed ("read", "sift", "resize") and the wall time of both
-        images together ("features"). An error of image 0 is raised before one of image 1.
+        """ImageFeatures of both images; SIFT runs on the two side by side (one OpenCV thread
+        each) when both need it and ``self.sift_side_by_side`` says so, else one after the
+        other with OpenCV's threads. Which is faster depends on the CPU
+        (``features.sift_schedule``; docs/benchmarks.md); the features are the same.
+        ``timings`` gets the per-image stages summed ("read", "sift", "resize") and the wall
+        time of both images together ("features"). An error of image 0 is raised before one
+        of image 1.
         """
         t = {} if timings is None else timings
         t0 = time.perf_counter()
         imgs = (img0, img1)
         done = [self.cache.lookup(img) if isinstance(img, (str, os.PathLike)) else None for img in imgs]
         todo = [i for i, item in enumerate(done) if item is None]
-        if len(todo) == 2 and (os.cpu_count() or 1) >= 2:
+        if len(todo) == 2 and self.sift_side_by_side:
             from vsmatch.parallel import fixed_opencv_threads  # (asyncio & co. only when used)
 
             t1: dict[str, float] = {}
