@@ -19,6 +19,14 @@ SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
 EXAMPLE_PAIR = REPO_ROOT / "examples" / "pair"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _private_cache_dir(tmp_path_factory) -> None:
+    """vsmatch's user cache (optimised ONNX graphs) in a temporary folder, never ~/.cache:
+    set for this process and inherited by the CLI subprocesses."""
+    if "VSMATCH_CACHE_DIR" not in os.environ:
+        os.environ["VSMATCH_CACHE_DIR"] = str(tmp_path_factory.mktemp("vsmatch-cache"))
+
+
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     return REPO_ROOT

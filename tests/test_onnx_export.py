@@ -232,3 +232,31 @@ def test_light_variant_parity(tmp_path: Path, ref) -> None:
         x, i0, i1 = _case(ref, name, rows)
         chk = compare(pr.run_graph(x, i0, i1), net, x, i0, i1)
         assert chk.passed, chk.failures
+
+
+def test_optimised_graph_cache(exported, ref, tmp_path: Path, monkeypatch) -> None:
+    """The first session stores onnxruntime's optimised graph, the next loads it (same
+    outputs); a damaged cache file is replaced; an empty VSMATCH_CACHE_DIR or a cache that
+    cannot be written means no cache, and the graph still loads."""
+    from vsmatch.runtime.onnx_backend import OnnxPruner, optimised_graph_dir
+
+    monkeypatch.setenv("VSMATCH_CACHE_DIR", str(tmp_path / "c"))
+    assert optimised_graph_dir() == tmp_path / "c" / "onnx"
+    x, i0, i1 = _case(ref, "caseA", None)
+    first = OnnxPruner(exported.onnx)
+    stored = list((tmp_path / "c" / "onnx").iterdir())
+    assert not first.optimised_from_cache and len(stored) == 1 and stored[0].suffix == ".onnx"
+    second = OnnxPruner(exported.onnx)
+    assert second.optimised_from_cache and second.metadata == first.metadata
+    a, b = first.run_graph(x, i0, i1), second.run_graph(x, i0, i1)
+    for name in ("scores", "E", "kept"):
+        np.testing.assert_array_equal(a[name], b[name])
+    stored[0].write_bytes(b"\x08\x07 not a graph")  # damaged: optimised again, file replaced
+    third = OnnxPruner(exported.onnx)
+    assert not third.optimised_from_cache and OnnxPruner(exported.onnx).optimised_from_cache
+    assert [p.name for p in (tmp_path / "c" / "onnx").iterdir()] == [stored[0].name]
+    monkeypatch.setenv("VSMATCH_CACHE_DIR", "")
+    assert optimised_graph_dir() is None and not OnnxPruner(exported.onnx).optimised_from_cache
+    (tmp_path / "file").write_text("a file where the cache folder would be")
+    monkeypatch.setenv("VSMATCH_CACHE_DIR", str(tmp_path / "file"))
+    assert not OnnxPruner(exported.onnx).optimised_from_cache

@@ -624,7 +624,7 @@ def export_onnx(
         onnx.save_model(model, tmp)
         from vsmatch.runtime.onnx_backend import OnnxPruner
 
-        sess = OnnxPruner(tmp)
+        sess = OnnxPruner(tmp, reuse_optimised=False)  # a check, not a graph to keep
         checks = []
         net64 = copy.deepcopy(net).double()
         for n in check_sizes:
