@@ -8,7 +8,10 @@ Both backends run their real per-pair call (``OnnxPruner`` / ``TorchPruner``: nu
 one warm-up call each, then ``--repeats`` calls alternating between the two, and the median is
 reported.  Without ``--onnx`` the weights are exported to a temporary graph first (about two
 minutes here; that graph was checked against PyTorch by the export).  Both get ``--threads``
-intra-op threads.  Prints a table and ends with one JSON line.  Set LD_PRELOAD=libtcmalloc or
+intra-op threads.  It also times the start of each backend: ``TorchPruner`` (torch already
+imported) and ``OnnxPruner`` twice on a fresh optimised-graph cache (the first start optimises
+and stores the graph, the second loads it; ``vsmatch.runtime.onnx_backend``).  Prints a table
+and ends with one JSON line.  Set LD_PRELOAD=libtcmalloc or
 THP_MEM_ALLOC_ENABLE=1 before running to see the allocator effect on PyTorch described in
 ../shared/design.md (the JSON records both).
 """
@@ -50,7 +53,9 @@ def main(argv: list[str] | None = None) -> int:
     sizes = [int(s) for s in args.sizes.split(",")]
     torch.set_num_threads(args.threads)
     try:
+        t = time.perf_counter()
         torch_pruner = TorchPruner(args.weights)
+        load_s = {"torch_pruner": time.perf_counter() - t}
         tmpdir = None
         onnx_path = args.onnx
         if onnx_path is None:
@@ -59,7 +64,18 @@ def main(argv: list[str] | None = None) -> int:
             t = time.perf_counter()
             export_onnx(args.weights, onnx_path, check_sizes=(max(sizes),))
             print(f"exported {onnx_path} in {time.perf_counter() - t:.0f} s", file=sys.stderr)
-        onnx_pruner = OnnxPruner(onnx_path, threads=args.threads)
+        before = os.environ.get("VSMATCH_CACHE_DIR")
+        with tempfile.TemporaryDirectory(prefix="vsmatch-bench-cache-") as cache:
+            os.environ["VSMATCH_CACHE_DIR"] = cache  # fresh: the first start optimises
+            for name in ("onnx_first_start", "onnx_cached_start"):
+                t = time.perf_counter()
+                onnx_pruner = OnnxPruner(onnx_path, threads=args.threads)
+                load_s[name] = time.perf_counter() - t
+            assert onnx_pruner.optimised_from_cache
+        if before is None:
+            del os.environ["VSMATCH_CACHE_DIR"]
+        else:
+            os.environ["VSMATCH_CACHE_DIR"] = before
     except VsmatchError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -82,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
                      "torch_ms_all": [round(v, 1) for v in t_torch],
                      "onnx_ms_all": [round(v, 1) for v in t_onnx]})
         print(f"{n:>6} {mt:>10.1f} {mo:>10.1f} {mt / mo:>10.2f}x")
+    print("start (s): " + ", ".join(f"{k} {v:.3f}" for k, v in load_s.items())
+          + f"; the cached start is {load_s['onnx_first_start'] / load_s['onnx_cached_start']:.1f}x faster")
     if tmpdir is not None:
         tmpdir.cleanup()
     import onnxruntime
@@ -91,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         "threads": args.threads, "repeats": args.repeats, "torch": torch.__version__,
         "onnxruntime": onnxruntime.__version__, "ld_preload": os.environ.get("LD_PRELOAD", ""),
         "thp_mem_alloc_enable": os.environ.get("THP_MEM_ALLOC_ENABLE", ""), "rows": rows,
+        "start_s": {k: round(v, 3) for k, v in load_s.items()},
     }))
     return 0
 

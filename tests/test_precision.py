@@ -44,6 +44,8 @@ def test_auto_rule(tmp_path):
     # explicit choices are honoured on the CPU
     assert resolve_precision("fp32", w, flags=AMX, checks_file=passed).precision == "fp32"
     assert resolve_precision("bf16", w, flags=PLAIN, checks_file=failed).precision == "bf16"
+    assert "emulated" in resolve_precision("bf16", w, flags=PLAIN, checks_file=failed).reason
+    assert resolve_precision("bf16", w, flags=AMX, checks_file=failed).reason == "requested"
     with pytest.raises(VsmatchError):
         resolve_precision("int4", w)
     assert bf16_hardware(frozenset({"avx512_bf16"})) and not bf16_hardware(PLAIN)
@@ -114,7 +116,7 @@ def test_default_path_passes_the_accuracy_guard(shared_data):
             assert kept_agreement(ref.kept, out.kept) >= MIN_KEPT_AGREEMENT
     assert all(0.5 < a <= 1.0 for a in agreements)
     if auto.precision == "fp32":
-        assert choice.reason in ("requested",) or choice.reason.startswith("auto:")
+        assert choice.reason.startswith(("requested", "auto:"))
 
 
 def test_cli_precision_option(shared_data, tmp_path):

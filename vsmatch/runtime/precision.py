@@ -131,6 +131,9 @@ def resolve_precision(requested: str = "auto", weights_file: str | Path | None =
             raise VsmatchError("--precision bf16 is implemented for the CPU only")
         return PrecisionChoice("fp32", f"auto: float32 on {device}")
     if requested == "bf16":
+        if not bf16_hardware(flags):  # measured 8x slower than fp32 on an AVX2-only EPYC
+            return PrecisionChoice("bf16", "requested (emulated: the CPU has neither AMX-BF16 nor "
+                                           "AVX512_BF16, so slower than fp32)")
         return PrecisionChoice("bf16", "requested")
     if not bf16_hardware(flags):
         return PrecisionChoice("fp32", "auto: the CPU has neither AMX-BF16 nor AVX512_BF16")
