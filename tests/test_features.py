@@ -309,3 +309,28 @@ def test_sift_schedule_by_cpu() -> None:
 
     est = TwoViewEstimator()
     assert (est.sift_side_by_side, est.sift_schedule_reason) == F.sift_schedule()
+
+
+def test_first_pair_loads_the_network_beside_sift(tmp_path: Path, example_pair: Path) -> None:
+    """The first vsformer pair loads the weights in a thread while SIFT runs: the same pose as
+    with a loaded network, a 'load model' timing; errors keep their order (the images' first,
+    then the weights'), and the classic methods load nothing."""
+    from vsmatch.errors import WeightsError
+    from vsmatch.pipeline import TwoViewEstimator
+
+    paths = [example_pair / "image0.png", example_pair / "image1.png"]
+    K = np.loadtxt(example_pair / "K.txt")
+    fresh = TwoViewEstimator()
+    first = fresh.estimate(*paths, K)
+    assert "load model" in first.timings and fresh._pruner is not None
+    again = TwoViewEstimator(pruner=fresh.pruner).estimate(*paths, K)
+    assert "load model" not in again.timings
+    np.testing.assert_array_equal(first.R, again.R)
+    np.testing.assert_array_equal(first.inliers, again.inliers)
+    missing = tmp_path / "no-such-weights.safetensors"
+    with pytest.raises(WeightsError, match="not found"):
+        TwoViewEstimator(weights=str(missing)).estimate(*paths, K)
+    with pytest.raises(ImageError, match="not found"):
+        TwoViewEstimator(weights=str(missing)).estimate(tmp_path / "missing.jpg", paths[1], K)
+    classic = TwoViewEstimator(method="ratio+poselib")
+    assert "load model" not in classic.estimate(*paths, K).timings and classic._pruner is None

@@ -519,6 +519,12 @@ class TwoViewEstimator:
                                           self.precision)
         return self._pruner
 
+    def _timed_load(self) -> float:
+        """Loads the pruner; returns the seconds it took."""
+        t0 = time.perf_counter()
+        self.pruner  # noqa: B018 - loads it
+        return time.perf_counter() - t0
+
     def features(self, img: Any, timings: dict[str, float] | None = None) -> ImageFeatures:
         """ImageFeatures of a path (cached) or an RGB array."""
         if isinstance(img, (str, os.PathLike)):
@@ -573,20 +579,33 @@ class TwoViewEstimator:
         timings: dict[str, float] = {}
         cam0 = as_camera(K0) if K0 is not None else None
         cam1 = as_camera(K1) if K1 is not None else cam0
-        f0, f1 = self.features_pair(img0, img1, timings)
-        if cam0 is not None:
-            _check_size(cam0, f0.image_size, 0)
-        if cam1 is not None:
-            _check_size(cam1, f1.image_size, 1)
-        guesses = [CameraGuess(cam, "file", image_size=f.image_size) if cam is not None
-                   else guess_camera(img, f.image_size, use_exif)
-                   for cam, img, f in ((cam0, img0, f0), (cam1, img1, f1))]
-        with _Timer(timings, "match"):
-            matches = match_nn(f0.features, f1.features)
         method = self.method if method is None else method
+        # The first pair loads the network beside SIFT: importing torch and reading the weights
+        # (1-3 s) is mostly Python and SIFT releases the GIL, so the two overlap (measured 0.6 s
+        # less on 2 cores, docs/benchmarks.md). Errors keep their order: the images' and the
+        # intrinsics' first, then the weights'.
+        loading = None
         if is_vsformer(method) and self._pruner is None:
-            with _Timer(timings, "load model"):  # the first pair pays for it: say so
-                self.pruner  # noqa: B018 - loads it
+            pool = ThreadPoolExecutor(1, thread_name_prefix="vsmatch-load-model")
+            loading = pool.submit(self._timed_load)
+            pool.shutdown(wait=False)  # no more work: the thread ends with the load
+        try:
+            f0, f1 = self.features_pair(img0, img1, timings)
+            if cam0 is not None:
+                _check_size(cam0, f0.image_size, 0)
+            if cam1 is not None:
+                _check_size(cam1, f1.image_size, 1)
+            guesses = [CameraGuess(cam, "file", image_size=f.image_size) if cam is not None
+                       else guess_camera(img, f.image_size, use_exif)
+                       for cam, img, f in ((cam0, img0, f0), (cam1, img1, f1))]
+            with _Timer(timings, "match"):
+                matches = match_nn(f0.features, f1.features)
+        except BaseException:
+            if loading is not None:
+                loading.exception()  # waits; the load's own error is not this pair's first problem
+            raise
+        if loading is not None:
+            timings["load model"] = loading.result()  # the first pair pays for it: say so
         pruner = self.pruner if is_vsformer(method) else None
         res = estimate_with_guesses(
             f0.features.keypoints, f1.features.keypoints, matches, guesses[0], guesses[1],
