@@ -12,7 +12,9 @@ resize of both images through ``TwoViewEstimator.features_pair``, one after the 
 identical features, and the bench says which was faster beside the schedule
 ``features.sift_schedule`` picks for this CPU.  ``whole pair`` is
 ``TwoViewEstimator.estimate`` end to end (fresh feature cache, the model already loaded), which
-is what ``vsmatch pair`` spends after loading.  For the NN matching our exact matcher
+is what ``vsmatch pair`` spends after loading.  ``first pair`` is what a fresh process spends
+from ``import vsmatch`` to the pose of its first pair (subprocesses, alternating, --repeat
+each): loading the network after SIFT (the old order) against beside it (``estimate``).  For the NN matching our exact matcher
 (``features.match_nn``: float32 BLAS distance matrix, argmin, second minimum, mutual check) is
 compared with ``cv2.BFMatcher(NORM_L2).knnMatch(k=2)`` + a reverse NN pass for the mutual flag,
 on the same descriptors; the two must agree on every nearest neighbour.
@@ -60,6 +62,34 @@ def bf_match(d0: np.ndarray, d1: np.ndarray):
     ratio = np.array([k[0].distance / max(k[1].distance, 1e-12) for k in knn])
     rev = np.array([m.trainIdx for m in back])
     return nn, ratio, rev[nn] == np.arange(len(d0))
+
+
+FIRST_PAIR = """
+import sys, time
+t0 = time.perf_counter()
+sys.path.insert(0, {repo!r})
+import cv2, numpy as np
+from vsmatch.pipeline import TwoViewEstimator
+cv2.setNumThreads({threads})
+est = TwoViewEstimator(method={method!r})
+p0, p1, K0, K1 = {p0!r}, {p1!r}, np.array({K0!r}), np.array({K1!r})
+if {after!r}:
+    est.features_pair(p0, p1)  # features, then the network's load, then the rest
+    est.pruner
+est.estimate(p0, p1, K0, K1)
+print(time.perf_counter() - t0)
+"""
+
+
+def first_pair_seconds(after: bool, p0: Path, p1: Path, K0, K1, method: str, threads: int) -> float:
+    """Seconds from import to the first pose in a fresh process (see the module docstring)."""
+    import subprocess
+
+    code = FIRST_PAIR.format(repo=str(REPO), threads=threads, method=method, p0=str(p0), p1=str(p1),
+                             K0=K0.tolist(), K1=K1.tolist(), after=after)
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
@@ -163,6 +193,14 @@ def main() -> None:
           f"{os.getloadavg()[0]:.1f})")
     for k, r in rows.items():
         print(f"{k:>30} {r['cpu_s']:>8.4f} {r['wall_s']:>8.4f}")
+    first = {"after": [], "beside": []}
+    for _ in range(args.repeat):
+        for mode in first:
+            first[mode].append(first_pair_seconds(mode == "after", p0, p1, cam0.K, cam1.K,
+                                                  args.method, args.threads))
+    first_s = {k: statistics.median(v) for k, v in first.items()}
+    print(f"first pair in a fresh process: network loaded after SIFT {first_s['after']:.3f} s, "
+          f"beside SIFT {first_s['beside']:.3f} s ({first_s['after'] / first_s['beside']:.2f}x)")
     chosen, reason = F.sift_schedule()
     faster = wall["features, side by side"] < wall["features, one after the other"]
     print(f"SIFT schedule for this CPU: {reason}; measured faster here: "
@@ -183,6 +221,8 @@ def main() -> None:
         "features_side_by_side_speedup": round(wall["features, one after the other"]
                                                / wall["features, side by side"], 2),
         "features_side_by_side_identical": bool(same_features),
+        "first_pair_s": {"load_after_sift": round(first_s["after"], 3),
+                         "load_beside_sift": round(first_s["beside"], 3)},
         "sift_schedule": {"side_by_side": chosen, "reason": reason, "measured_side_by_side_faster": faster},
         "nn_ours_s": round(wall["match"], 5),
         "nn_bfmatcher_s": round(t_bf, 5),

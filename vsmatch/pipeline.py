@@ -580,12 +580,12 @@ class TwoViewEstimator:
         cam0 = as_camera(K0) if K0 is not None else None
         cam1 = as_camera(K1) if K1 is not None else cam0
         method = self.method if method is None else method
-        # The first pair loads the network beside SIFT: importing torch and reading the weights
-        # (1-3 s) is mostly Python and SIFT releases the GIL, so the two overlap (measured 0.6 s
-        # less on 2 cores, docs/benchmarks.md). Errors keep their order: the images' and the
+        # The first pair loads the network beside SIFT (given a second CPU): importing torch and
+        # reading the weights (1-3 s) is mostly Python and SIFT releases the GIL, so the two
+        # overlap (bench/pair_stages.py "first pair", docs/benchmarks.md). Errors keep their order: the images' and the
         # intrinsics' first, then the weights'.
         loading = None
-        if is_vsformer(method) and self._pruner is None:
+        if is_vsformer(method) and self._pruner is None and (os.cpu_count() or 1) >= 2:
             pool = ThreadPoolExecutor(1, thread_name_prefix="vsmatch-load-model")
             loading = pool.submit(self._timed_load)
             pool.shutdown(wait=False)  # no more work: the thread ends with the load
@@ -606,6 +606,8 @@ class TwoViewEstimator:
             raise
         if loading is not None:
             timings["load model"] = loading.result()  # the first pair pays for it: say so
+        elif is_vsformer(method) and self._pruner is None:  # one CPU: nothing to overlap with
+            timings["load model"] = self._timed_load()
         pruner = self.pruner if is_vsformer(method) else None
         res = estimate_with_guesses(
             f0.features.keypoints, f1.features.keypoints, matches, guesses[0], guesses[1],
