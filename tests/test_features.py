@@ -297,8 +297,10 @@ model\t\t: 167
 def test_sift_schedule_by_cpu() -> None:
     """The pair's SIFT schedule follows the CPU measurements table; unknown CPUs and single
     CPUs run one image after the other (OpenCV's threads)."""
-    assert F.cpu_identity(AMD_CPUINFO) == ("AuthenticAMD", 25, 1)  # the first processor only
-    assert F.cpu_identity("flags\t: avx2\n") is None
+    from vsmatch.runtime.precision import cpu_identity
+
+    assert cpu_identity(AMD_CPUINFO) == ("AuthenticAMD", 25, 1)  # the first processor only
+    assert cpu_identity("flags\t: avx2\n") is None
     assert F.sift_schedule(("AuthenticAMD", 25, 1), cpus=2)[0] is False
     ok, why = F.sift_schedule(("GenuineIntel", 6, 167), cpus=2)
     assert ok is True and "measured: side by side" in why

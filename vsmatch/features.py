@@ -281,29 +281,8 @@ SIFT_SIDE_BY_SIDE = {
 }
 
 
-def cpu_identity(cpuinfo: str | None = None) -> tuple[str, int, int] | None:
-    """(vendor_id, cpu family, model) of the first processor in /proc/cpuinfo, or None."""
-    if cpuinfo is None:
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text()
-        except OSError:
-            return None
-    fields: dict[str, str] = {}
-    for line in cpuinfo.splitlines():
-        if not line.strip():
-            if fields:
-                break  # the first processor's block is enough
-            continue
-        key, _, value = line.partition(":")
-        fields.setdefault(key.strip(), value.strip())
-    try:
-        return fields["vendor_id"], int(fields["cpu family"]), int(fields["model"])
-    except (KeyError, ValueError):
-        return None
-
-
 def sift_schedule(identity: tuple[str, int, int] | None = None,
-                      cpus: int | None = None) -> tuple[bool, str]:
+                  cpus: int | None = None) -> tuple[bool, str]:
     """Whether a pair's two SIFT runs go side by side here, and why (for reports).
 
     Only on two or more CPUs of a kind measured to gain from it (``SIFT_SIDE_BY_SIDE``); any
@@ -312,11 +291,14 @@ def sift_schedule(identity: tuple[str, int, int] | None = None,
     """
     if ((os.cpu_count() or 1) if cpus is None else cpus) < 2:
         return False, "one CPU: one after the other"
-    ident = cpu_identity() if identity is None else identity
-    if ident is None:
+    if identity is None:
+        from vsmatch.runtime.precision import cpu_identity  # the CPU introspection lives there
+
+        identity = cpu_identity()
+    if identity is None:
         return False, "CPU unknown: one after the other (OpenCV's threads)"
-    name = f"{ident[0]} family {ident[1]} model {ident[2]}"
-    known = SIFT_SIDE_BY_SIDE.get(ident)
+    name = f"{identity[0]} family {identity[1]} model {identity[2]}"
+    known = SIFT_SIDE_BY_SIDE.get(identity)
     if known is None:
         return False, f"{name} not measured: one after the other (OpenCV's threads)"
     return known, f"{name} measured: " + ("side by side" if known else "one after the other (OpenCV's threads)")

@@ -582,8 +582,8 @@ class TwoViewEstimator:
         method = self.method if method is None else method
         # The first pair loads the network beside SIFT (given a second CPU): importing torch and
         # reading the weights (1-3 s) is mostly Python and SIFT releases the GIL, so the two
-        # overlap (bench/pair_stages.py "first pair", docs/benchmarks.md). Errors keep their order: the images' and the
-        # intrinsics' first, then the weights'.
+        # overlap (bench/pair_stages.py "first pair", docs/benchmarks.md). Errors keep their
+        # order: the images' and the intrinsics' first, then the weights'.
         loading = None
         if is_vsformer(method) and self._pruner is None and (os.cpu_count() or 1) >= 2:
             pool = ThreadPoolExecutor(1, thread_name_prefix="vsmatch-load-model")

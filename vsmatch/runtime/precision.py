@@ -64,6 +64,27 @@ def cpu_flags() -> frozenset[str]:
     return frozenset()
 
 
+def cpu_identity(cpuinfo: str | None = None) -> tuple[str, int, int] | None:
+    """(vendor_id, cpu family, model) of the first processor in /proc/cpuinfo, or None."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return None
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        if not line.strip():
+            if fields:
+                break  # the first processor's block is enough
+            continue
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    try:
+        return fields["vendor_id"], int(fields["cpu family"]), int(fields["model"])
+    except (KeyError, ValueError):
+        return None
+
+
 def cpu_description() -> str:
     """'model name; flags relevant here' for reports and benches."""
     name = ""
