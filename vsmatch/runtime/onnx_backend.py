@@ -8,10 +8,10 @@ This module must never import torch (a test blocks the import): it uses numpy, o
 and the numpy half of :mod:`vsmatch.geometry`.
 
 Loading: onnxruntime's graph optimisation (``ORT_ENABLE_ALL``) is most of a session's start-up
-(1.3 of 1.7 s for the default graph on an AMD EPYC). Its result is kept, as onnxruntime can
-write it, in :func:`optimised_graph_dir` under a key of the graph's SHA-256, the onnxruntime
-version and the CPU (the optimised graph may use the CPU's layouts), and later sessions load
-that file with optimisation off (0.25 s there; the same outputs). A cache that cannot be
+(the default graph's session took 1.3-1.7 s on an AMD EPYC, docs/benchmarks.md). Its result is
+kept, as onnxruntime can write it, in :func:`optimised_graph_dir` under a key of the graph's
+SHA-256, the onnxruntime version and the CPU (the optimised graph may use the CPU's layouts),
+and later sessions load that file with optimisation off (0.25 s there; the same outputs). A cache that cannot be
 written or read is skipped: the graph is then optimised at every start, as before.
 """
 from __future__ import annotations
