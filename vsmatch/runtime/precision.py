@@ -52,13 +52,18 @@ class PrecisionChoice:
 
 
 @functools.lru_cache(maxsize=1)
+def _cpuinfo() -> str:
+    """/proc/cpuinfo, read once per process ("" where there is no such file)."""
+    try:
+        return Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
+
+
+@functools.lru_cache(maxsize=1)
 def cpu_flags() -> frozenset[str]:
     """The CPU feature flags of /proc/cpuinfo (empty where there is no such file)."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return frozenset()
-    for line in text.splitlines():
+    for line in _cpuinfo().splitlines():
         if line.startswith("flags"):
             return frozenset(line.split(":", 1)[1].split())
     return frozenset()
@@ -66,13 +71,8 @@ def cpu_flags() -> frozenset[str]:
 
 def cpu_identity(cpuinfo: str | None = None) -> tuple[str, int, int] | None:
     """(vendor_id, cpu family, model) of the first processor in /proc/cpuinfo, or None."""
-    if cpuinfo is None:
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text()
-        except OSError:
-            return None
     fields: dict[str, str] = {}
-    for line in cpuinfo.splitlines():
+    for line in (_cpuinfo() if cpuinfo is None else cpuinfo).splitlines():
         if not line.strip():
             if fields:
                 break  # the first processor's block is enough
@@ -88,13 +88,10 @@ def cpu_identity(cpuinfo: str | None = None) -> tuple[str, int, int] | None:
 def cpu_description() -> str:
     """'model name; flags relevant here' for reports and benches."""
     name = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    for line in _cpuinfo().splitlines():
+        if line.startswith("model name"):
+            name = line.split(":", 1)[1].strip()
+            break
     wanted = ("avx2", "avx512f", "avx512_bf16", "avx512_vnni", "avx_vnni", "amx_bf16", "amx_int8", "amx_tile")
     have = [f for f in wanted if f in cpu_flags()]
     return f"{name or 'unknown CPU'}; {os.cpu_count()} CPUs; flags: {' '.join(have) or 'none of ' + ','.join(wanted)}"
