@@ -7,7 +7,8 @@ import pytest
 from vsmatch.camera import Camera, denormalize_points, normalize_points
 from vsmatch.data.build import build_synth, synth_one
 from vsmatch.data.cache import PairCache, epipolar_distance_np
-from vsmatch.data.synth import random_scene, render, synth_pair, true_correspondences
+from vsmatch.data.synth import (HARD_KINDS, _look_at, hard_scene, object_scene, random_scene, render,
+                                synth_pair, true_correspondences)
 
 
 @pytest.fixture(scope="module")
@@ -89,3 +90,40 @@ def test_build_synth_is_deterministic_and_documented(tmp_path):
     np.testing.assert_array_equal(c[1]["xs"], again.xs)
     np.testing.assert_array_equal(c[1]["ys"], again.ys)
     assert c[0]["name0"] == "synth000000_0"
+
+
+def _image_down(R: np.ndarray) -> np.ndarray:
+    """World "down" (+y) in a camera's image plane (x, y), unit length."""
+    d = (R @ np.array([0.0, 1.0, 0.0]))[:2]
+    return d / np.linalg.norm(d)
+
+
+def test_cameras_are_upright_unless_rolled_on_purpose():
+    # A camera at the origin looking along +z with world up = -y is the identity (OpenCV axes).
+    np.testing.assert_allclose(_look_at(np.zeros(3), np.array([0, 0, 5.0]), np.array([0, -1.0, 0]), 0.0),
+                               np.eye(3), atol=1e-12)
+    # Every scene but the deliberate "roll" kind shows the world's down as down in both images
+    # (the old _look_at turned most second cameras upside down).
+    rng = np.random.default_rng(11)
+    scenes = [random_scene(rng) for _ in range(8)] + [object_scene(rng) for _ in range(8)]
+    scenes += [hard_scene(rng, k) for k in HARD_KINDS if k != "roll" for _ in range(4)]
+    for sc in scenes:
+        for R in (sc.R0, sc.R1):
+            assert _image_down(R)[1] > 0.8  # within ~37 degrees of the image's y axis
+    rolled = [hard_scene(rng, "roll") for _ in range(8)]
+    assert all(_image_down(sc.R1)[1] < np.cos(np.deg2rad(25)) for sc in rolled)
+
+
+def test_object_style_is_a_turntable_with_few_correct_matches():
+    rng = np.random.default_rng(12)
+    sc = object_scene(rng)
+    assert len(sc.planes) >= 2 * 6 + 2  # two or more boxes, the turntable and the backdrop
+    assert abs(sc.C0[1] - sc.C1[1]) < 1e-9  # both cameras at the same height
+    r0, r1 = np.linalg.norm(sc.C0[[0, 2]]), np.linalg.norm(sc.C1[[0, 2]])
+    assert abs(r0 - r1) < 1e-9  # ... and distance from the turntable's axis
+    turn = np.degrees(np.arccos(np.clip(sc.C0[[0, 2]] @ sc.C1[[0, 2]] / (r0 * r1), -1, 1)))
+    assert 8 - 1e-6 <= turn <= 45 + 1e-6
+    rec = synth_one(3, 0, style="object")
+    assert rec.name0 == "synth_object000000_0"
+    inliers = (rec.ys < 1e-4).mean()
+    assert 0.005 < inliers < 0.5  # the dark backdrop's noise keypoints match wrongly

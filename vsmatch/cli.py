@@ -351,9 +351,10 @@ def dataset_build(pairs_file: Path, root: Path, out_file: Path, cameras: Path | 
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--workers", default=1, show_default=True, type=int,
               help="Processes; the result does not depend on it.")
-@click.option("--style", type=click.Choice(["default", "hard"]), default="default", show_default=True,
+@click.option("--style", type=click.Choice(["default", "hard", "object"]), default="default", show_default=True,
               help="hard: one-plane scenes, indoor rooms with weak/repeated texture, strong roll, "
-                   "wide baselines; a quarter at 1280x960.")
+                   "wide baselines; object: boxes on a turntable before a dark backdrop; a quarter "
+                   "of both at 1280x960.")
 def dataset_synth(out_file: Path, num_pairs: int, seed: int, workers: int, style: str) -> None:
     """Render synthetic multi-plane pairs (exact ground truth) into a training cache."""
     from vsmatch.data.build import build_synth

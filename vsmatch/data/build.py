@@ -117,7 +117,8 @@ def build_real(
 
 def synth_one(seed: int, index: int, max_tries: int = 20, style: str = "default") -> PairRecord:
     """Synthetic pair ``index`` of the dataset with ``seed`` (retries inside its own stream);
-    style "hard" draws from ``vsmatch.data.synth.hard_scene`` (its own stream)."""
+    styles "hard" and "object" draw from ``vsmatch.data.synth.hard_scene`` / ``object_scene``
+    (a stream of their own, not the default style's)."""
     from vsmatch.data.synth import synth_pair
 
     rng = np.random.default_rng([seed, index] if style == "default" else [seed, index, 1])
@@ -141,7 +142,7 @@ def build_synth(
     progress: Progress | None = None,
     style: str = "default",
 ) -> tuple[Path, int]:
-    """Render ``num_pairs`` synthetic pairs (``style`` "default" or "hard") into a training
+    """Render ``num_pairs`` synthetic pairs (``style`` "default", "hard" or "object") into a training
     cache. Returns (path, pairs)."""
     if num_pairs < 1:
         raise InputError("--pairs must be at least 1")

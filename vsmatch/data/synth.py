@@ -15,6 +15,12 @@ noise, random colour mixing and random shapes); nothing is read from disk.
 and repeated textures) with boxes, a strong roll about the optical axis, a wide baseline with
 little overlap (few inliers), each rendered at 640x480 or, one pair in four, at 1280x960.
 
+``style="object"`` is an object on a turntable (Middlebury's dino and temple, product shots):
+a cluster of textured boxes, often of low-contrast, plaster-like texture, standing on a dark
+disc in front of a near-black backdrop, seen by two cameras at the same height 8-45 degrees
+apart around the turntable's axis. Most keypoints then fall on sensor noise in the dark, so
+few NN matches are right, and those on the object crowd a small part of the image.
+
 The front end is then exactly the one of inference (``vsmatch.features``: SIFT-2000, 1-NN,
 ``model_image``), and the ground truth is exact: x_cam1 = R x_cam0 + t.
 """
@@ -27,11 +33,11 @@ import numpy as np
 
 from vsmatch.data.cache import PairRecord, make_record
 
-__all__ = ["Plane", "Scene", "random_scene", "hard_scene", "render", "true_correspondences",
+__all__ = ["Plane", "Scene", "random_scene", "hard_scene", "object_scene", "render", "true_correspondences",
            "synth_pair", "STYLES", "HARD_KINDS"]
 
 WIDTH, HEIGHT = 640, 480
-STYLES = ("default", "hard")
+STYLES = ("default", "hard", "object")
 HARD_KINDS = ("plane", "room", "roll", "wide")
 
 
@@ -155,10 +161,13 @@ def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
 
 
 def _look_at(C: np.ndarray, target: np.ndarray, up: np.ndarray, roll: float) -> np.ndarray:
-    """World->camera rotation of a camera at C looking at target (OpenCV axes: z forward, y down)."""
+    """World->camera rotation of a camera at C looking at target (OpenCV axes: z forward, y down),
+    its image upright: the camera's y axis is the projection of ``-up`` (world "down")."""
     z = target - C
     z /= np.linalg.norm(z)
-    x = np.cross(up, z)
+    # x = down x z = z x up. (Until 2026-12-17 this was up x z, which turned every camera made
+    # here 180 degrees about its optical axis: most synthetic pairs were upside down.)
+    x = np.cross(z, up)
     if np.linalg.norm(x) < 1e-6:
         x = np.cross(np.array([1.0, 0, 0]), z)
     x /= np.linalg.norm(x)
@@ -307,6 +316,78 @@ def hard_scene(rng: np.random.Generator, kind: str | None = None) -> Scene:
     return Scene(planes, K0, K1, np.eye(3), np.zeros(3), R1, C1, size)
 
 
+def _face(rng, centre, a, b, half, texel, contrast: float = 1.0, dark: float = 0.0) -> Plane:
+    """A finite textured rectangle spanned by the unit axes a, b (a box face); contrast < 1
+    squeezes the texture towards its mean (plaster, matte plastic), dark > 0 dims it."""
+    tex = random_texture(rng, 512).astype(np.float32)
+    tex = tex.mean() + (tex - tex.mean()) * contrast
+    tex = np.clip(tex * (1.0 - dark), 0, 255).astype(np.uint8)
+    pyr = [tex]
+    for _ in range(5):
+        pyr.append(cv2.pyrDown(pyr[-1]))
+    return Plane(np.asarray(centre, float), np.asarray(a, float), np.asarray(b, float),
+                 np.asarray(half, float), float(texel), pyr)
+
+
+def object_scene(rng: np.random.Generator) -> Scene:
+    """An object on a turntable: 2-5 boxes clustered on a dark disc (a square, in fact) before a
+    near-black backdrop; camera 1 is camera 0 turned 8-45 degrees about the turntable's vertical
+    axis (with a little jitter), as when the object turns in front of a fixed camera."""
+    size = (1280, 960) if rng.random() < 0.25 else (WIDTH, HEIGHT)
+    w, h = size
+    K0 = _random_K(rng, w, h)
+    K1 = K0.copy() if rng.random() < 0.8 else _random_K(rng, w, h)
+    dist = rng.uniform(0.8, 2.5)  # camera to turntable axis, metres
+    elev = np.deg2rad(rng.uniform(5, 35))  # cameras look down at the object
+    scale = dist * rng.uniform(0.12, 0.25)  # object size: a third to two thirds of the view
+    axis_pt = np.zeros(3)  # turntable centre on its top surface, world frame; y points down
+    plaster = rng.random() < 0.6
+    planes: list[Plane] = []
+    for _ in range(int(rng.integers(2, 6))):  # boxes of random size, stacked around the axis
+        sx, sy, sz = scale * rng.uniform(0.25, 0.8, 3)
+        cx, cz = scale * rng.uniform(-0.35, 0.35, 2)
+        base = -scale * rng.uniform(0.0, 0.5) if rng.random() < 0.4 else 0.0
+        centre = np.array([cx, base - sy / 2, cz])
+        yaw = rng.uniform(0, np.pi / 2)
+        ex = np.array([np.cos(yaw), 0.0, np.sin(yaw)])
+        ey = np.array([0.0, 1.0, 0.0])
+        ez = np.cross(ex, ey)
+        half = np.array([sx, sy, sz]) / 2
+        contrast = rng.uniform(0.1, 0.4) if plaster else rng.uniform(0.6, 1.0)
+        axes = (ex, ey, ez)
+        for k, (i, j) in enumerate(((1, 2), (0, 2), (0, 1))):  # the two faces normal to axis k
+            for sign in (1.0, -1.0):
+                planes.append(_face(rng, centre + sign * half[k] * axes[k], axes[i], axes[j],
+                                    [half[i], half[j]], 2 * max(half[i], half[j]) / 512, contrast))
+    # The turntable (a dark square under the object) and the backdrop (near black, unbounded).
+    planes.append(_face(rng, axis_pt + [0, 0.002, 0], [1.0, 0, 0], [0, 0, 1.0],
+                        [scale * 1.5, scale * 1.5], 3 * scale / 512, rng.uniform(0.1, 0.5),
+                        dark=rng.uniform(0.6, 0.9)))
+    back = _face(rng, [0, 0, 0], [1.0, 0, 0], [0, 1.0, 0], [np.inf, np.inf], dist / 300,
+                 rng.uniform(0.02, 0.1), dark=rng.uniform(0.85, 0.97))
+    planes.append(back)
+
+    def camera(angle: float) -> tuple[np.ndarray, np.ndarray]:
+        # Camera at (angle about the vertical axis, elevation above the turntable), aimed at
+        # the object's middle; returns (world->camera R, centre C).
+        C = dist * np.array([np.sin(angle) * np.cos(elev), -np.sin(elev), -np.cos(angle) * np.cos(elev)])
+        target = np.array([0.0, -scale * 0.3, 0.0]) + rng.normal(0, 0.03 * scale, 3)
+        return _look_at(C, target, np.array([0, -1.0, 0]), rng.normal(0, np.deg2rad(2))), C
+
+    a0 = rng.uniform(0, 2 * np.pi)
+    turn = np.deg2rad(rng.uniform(8, 45)) * rng.choice([-1, 1])
+    R0, C0 = camera(a0)
+    R1, C1 = camera(a0 + turn)
+    # The backdrop: behind the object as seen from both cameras, facing them.
+    mid = a0 + turn / 2
+    towards = -np.array([np.sin(mid), 0.0, -np.cos(mid)])  # from the axis away from the cameras
+    n_back = -towards
+    back.centre = towards * dist * rng.uniform(1.5, 3.0)
+    back.a = np.array([np.cos(mid), 0.0, np.sin(mid)])
+    back.b = np.cross(n_back, back.a)
+    return Scene(planes, K0, K1, R0, C0, R1, C1, size)
+
+
 # ----------------------------------------------------------------------------- rendering
 
 
@@ -420,7 +501,8 @@ def synth_pair(
     rng: np.random.Generator, index: int = 0, num_features: int = 2000, min_matches: int = 200,
     style: str = "default",
 ) -> tuple[PairRecord, Scene, tuple[np.ndarray, np.ndarray]] | None:
-    """Render one scene (``random_scene``, or ``hard_scene`` for style "hard"), run the
+    """Render one scene (``random_scene``, ``hard_scene`` for style "hard", ``object_scene``
+    for "object"), run the
     inference front end on it and label the NN matches.
 
     Returns (record, scene, (depth0, depth1)), or None when the pair is unusable (too few
@@ -431,7 +513,7 @@ def synth_pair(
 
     if style not in STYLES:
         raise ValueError(f"unknown synthetic style {style!r} (expected one of {STYLES})")
-    scene = hard_scene(rng) if style == "hard" else random_scene(rng)
+    scene = {"hard": hard_scene, "object": object_scene}.get(style, random_scene)(rng)
     img0, depth0 = render(scene, 0, rng)
     img1, depth1 = render(scene, 1, rng)
     f0, f1 = detect(img0, num_features), detect(img1, num_features)
@@ -449,8 +531,8 @@ def synth_pair(
     R, t = scene.relative_pose()
     rec = make_record(
         xs, R, t, scene.K0, scene.K1, model_image(img0), model_image(img1),
-        name0=f"synth{'_hard' if style == 'hard' else ''}{index:06d}_0",
-        name1=f"synth{'_hard' if style == 'hard' else ''}{index:06d}_1",
+        name0=f"synth{'' if style == 'default' else '_' + style}{index:06d}_0",
+        name1=f"synth{'' if style == 'default' else '_' + style}{index:06d}_1",
         ratios=m.ratios, mutual=m.mutual,
     )
     if int((rec.ys < 1e-4).sum()) < 20:
