@@ -40,7 +40,7 @@ def _weights() -> Path | None:
 
 
 WEIGHTS = _weights()
-# slow: one more full export (about 5 minutes on 2 cores); the default run exports the converted
+# slow: one more full export (about 2 minutes on 2 cores); the default run exports the converted
 # official checkpoint in tests/test_onnx_export.py.  `pytest -m slow` runs these.
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(WEIGHTS is None, reason=f"{DEFAULT_WEIGHTS} does not exist yet")]

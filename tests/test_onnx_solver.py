@@ -15,6 +15,7 @@ from vsmatch.export import (
     export_ready,
     graph_outputs,
     reductions_as_matmul,
+    tidy,
     torch_outputs,
 )
 from vsmatch.geometry import eight_point_design, smallest_eigenvector_jacobi, weighted_eight_point
@@ -104,7 +105,8 @@ def test_weighted_eight_point_solvers_agree() -> None:
         weighted_eight_point(x, logits, solver="svd")
 
 
-# slow: its own dynamo export of the unrolled sweeps (161 s of a 20-minute suite on an AMD EPYC);
+# slow: its own dynamo export of the unrolled sweeps (161 s of a 20-minute suite on an AMD EPYC
+# with onnxscript's rewriter, which vsmatch.export.tidy now leaves out);
 # the default run exports the whole network with this solver in test_onnx_export.py.
 @pytest.mark.slow
 def test_jacobi_exports_to_plain_onnx(tmp_path: Path) -> None:
@@ -122,7 +124,8 @@ def test_jacobi_exports_to_plain_onnx(tmp_path: Path) -> None:
     path = tmp_path / "ep.onnx"
     prog = torch.onnx.export(EightPoint(), (torch.randn(1, 100, 4), torch.randn(1, 2, 100)), None,
                              dynamo=True, opset_version=18, input_names=["x", "logits"],
-                             dynamic_shapes={"x": {1: n}, "logits": {2: n}})
+                             dynamic_shapes={"x": {1: n}, "logits": {2: n}}, optimize=False)
+    tidy(prog.model)  # as vsmatch.export does
     prog.save(str(path))
     model = onnx.load(str(path))
     assert {nd.domain for nd in model.graph.node} <= {""}, "custom operator in the graph"

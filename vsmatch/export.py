@@ -546,13 +546,46 @@ def _trace(net: nn.Module, opset: int, sample_n: int, verbose: bool) -> Any:
             prog = torch.onnx.export(
                 graph, (torch.from_numpy(x), torch.from_numpy(i0), torch.from_numpy(i1)), None,
                 dynamo=True, opset_version=opset, input_names=list(INPUT_NAMES),
-                output_names=list(OUTPUT_NAMES), external_data=False, optimize=True,
+                output_names=list(OUTPUT_NAMES), external_data=False, optimize=False,
                 dynamic_shapes={"x": {1: dim_n}, "image0": None, "image1": None},
             )
+            tidy(prog.model)
     except Exception as exc:  # the exporter raises many types; the message is what matters
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
         raise VsmatchError(f"ONNX export failed ({type(exc).__name__}): {first[:300]}") from exc
     return prog.model_proto
+
+
+def tidy(model: Any) -> None:
+    """The exporter's ``optimize=True`` without onnxscript's pattern rewriter; ``model`` is an
+    ``onnx_ir.Model``, changed in place.
+
+    Inlining, constant folding (twice, as onnxscript's optimiser does), dead-node removal,
+    constants lifted to initializers, deduplication and common subexpressions: what makes the
+    file small and standard. The rewriter's pattern matching was two thirds of an export of this
+    graph (394 of 599 profiled seconds on an AMD EPYC: 623,194 match attempts over its
+    5,000-odd nodes) for a graph that onnxruntime's own ``ORT_ENABLE_ALL`` fusions then run at
+    the same speed with bit-identical outputs (808.6 vs 804.0 ms at N = 2000, one thread).
+    """
+    import onnx_ir.passes.common as common
+    from onnx_ir.passes import PassManager, Sequential
+    from onnxscript.optimizer import _constant_folding as cf  # the pass optimize_ir runs
+
+    fold = cf.FoldConstantsPass(shape_inference=True, input_size_limit=cf.DEFAULT_CONSTANT_FOLD_INPUT_SIZE_LIMIT,
+                                output_size_limit=cf.DEFAULT_CONSTANT_FOLD_OUTPUT_SIZE_LIMIT)
+    Sequential(
+        common.InlinePass(),
+        PassManager([fold, common.RemoveUnusedNodesPass(),
+                     common.RemoveUnusedFunctionsPass(), common.RemoveUnusedOpsetsPass()],
+                    steps=2, early_stop=True),
+        common.RemoveUnusedNodesPass(),
+        common.LiftConstantsToInitializersPass(lift_all_constants=True, size_limit=0),
+        common.LiftSubgraphInitializersToMainGraphPass(),
+        common.DeduplicateInitializersPass(),
+        common.CommonSubexpressionEliminationPass(),
+        common.OutputFixPass(),
+        common.NameFixPass(),
+    )(model)
 
 
 def export_onnx(
