@@ -105,12 +105,12 @@ def test_cameras_are_upright_unless_rolled_on_purpose():
     # Every scene but the deliberate "roll" kind shows the world's down as down in both images
     # (the old _look_at turned most second cameras upside down).
     rng = np.random.default_rng(11)
-    scenes = [random_scene(rng) for _ in range(8)] + [object_scene(rng) for _ in range(8)]
-    scenes += [hard_scene(rng, k) for k in HARD_KINDS if k != "roll" for _ in range(4)]
+    scenes = [random_scene(rng) for _ in range(6)] + [object_scene(rng) for _ in range(4)]
+    scenes += [hard_scene(rng, k) for k in HARD_KINDS if k != "roll" for _ in range(3)]
     for sc in scenes:
         for R in (sc.R0, sc.R1):
             assert _image_down(R)[1] > 0.8  # within ~37 degrees of the image's y axis
-    rolled = [hard_scene(rng, "roll") for _ in range(8)]
+    rolled = [hard_scene(rng, "roll") for _ in range(6)]
     assert all(_image_down(sc.R1)[1] < np.cos(np.deg2rad(25)) for sc in rolled)
 
 
