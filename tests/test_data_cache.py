@@ -203,9 +203,11 @@ def test_cli_dataset_build_and_synth(shared_data, tmp_path):
                 "--include", r"^entry-P10/images/000[12]\.jpg$")
     assert p.returncode == 0, p.stderr
     assert "1 pairs" in p.stdout and len(PairCache.open(tmp_path / "e.h5")) == 1
-    p = run_cli("dataset", "synth", "--out", tmp_path / "s.h5", "--pairs", "1", "--seed", "3")
+    p = run_cli("dataset", "synth", "--out", tmp_path / "s.h5", "--pairs", "1", "--seed", "3",
+                "--style", "object")  # the default style: test_data_synth's build_synth test
     assert p.returncode == 0, p.stderr
-    assert len(PairCache.open(tmp_path / "s.h5")) == 1
+    c = PairCache.open(tmp_path / "s.h5")
+    assert len(c) == 1 and "style=object" in c.source and c[0]["name0"] == "synth_object000000_0"
     p = run_cli("dataset", "build", root / "pairs_gt.txt", "--root", root, "--out", tmp_path / "x.h5",
                 "--include", "no-such-scene")
     assert p.returncode == 2 and p.stderr.startswith("error:") and len(p.stderr.splitlines()) == 1
