@@ -17,7 +17,7 @@ little overlap (few inliers), each rendered at 640x480 or, one pair in four, at 
 
 ``style="object"`` is an object on a turntable (Middlebury's dino and temple, product shots):
 a cluster of textured boxes, often of low-contrast, plaster-like texture, standing on a dark
-disc in front of a near-black backdrop, seen by two cameras at the same height 8-45 degrees
+square in front of a near-black backdrop, seen by two cameras at the same height 8-45 degrees
 apart around the turntable's axis. Most keypoints then fall on sensor noise in the dark, so
 few NN matches are right, and those on the object crowd a small part of the image.
 
@@ -196,10 +196,15 @@ def _make_plane(rng, centre, normal, half, texel, weak: bool = False) -> Plane:
     ang = rng.uniform(0, 2 * np.pi)  # random in-plane texture rotation
     a, b = np.cos(ang) * a + np.sin(ang) * b, -np.sin(ang) * a + np.cos(ang) * b
     tex = weak_repeated_texture(rng, 512) if weak else random_texture(rng, 512)
+    return Plane(np.asarray(centre, float), a, b, np.asarray(half, float), float(texel), _mip_pyramid(tex))
+
+
+def _mip_pyramid(tex: np.ndarray, levels: int = 6) -> list[np.ndarray]:
+    """The texture and its pyrDown halvings (``render`` picks a level per pixel footprint)."""
     pyr = [tex]
-    for _ in range(5):
+    for _ in range(levels - 1):
         pyr.append(cv2.pyrDown(pyr[-1]))
-    return Plane(np.asarray(centre, float), a, b, np.asarray(half, float), float(texel), pyr)
+    return pyr
 
 
 def random_scene(rng: np.random.Generator, size: tuple[int, int] = (WIDTH, HEIGHT)) -> Scene:
@@ -322,15 +327,12 @@ def _face(rng, centre, a, b, half, texel, contrast: float = 1.0, dark: float = 0
     tex = random_texture(rng, 512).astype(np.float32)
     tex = tex.mean() + (tex - tex.mean()) * contrast
     tex = np.clip(tex * (1.0 - dark), 0, 255).astype(np.uint8)
-    pyr = [tex]
-    for _ in range(5):
-        pyr.append(cv2.pyrDown(pyr[-1]))
     return Plane(np.asarray(centre, float), np.asarray(a, float), np.asarray(b, float),
-                 np.asarray(half, float), float(texel), pyr)
+                 np.asarray(half, float), float(texel), _mip_pyramid(tex))
 
 
 def object_scene(rng: np.random.Generator) -> Scene:
-    """An object on a turntable: 2-5 boxes clustered on a dark disc (a square, in fact) before a
+    """An object on a turntable: 2-5 boxes clustered on a dark square turntable before a
     near-black backdrop; camera 1 is camera 0 turned 8-45 degrees about the turntable's vertical
     axis (with a little jitter), as when the object turns in front of a fixed camera."""
     size = (1280, 960) if rng.random() < 0.25 else (WIDTH, HEIGHT)
@@ -340,7 +342,6 @@ def object_scene(rng: np.random.Generator) -> Scene:
     dist = rng.uniform(0.8, 2.5)  # camera to turntable axis, metres
     elev = np.deg2rad(rng.uniform(5, 35))  # cameras look down at the object
     scale = dist * rng.uniform(0.12, 0.25)  # object size: a third to two thirds of the view
-    axis_pt = np.zeros(3)  # turntable centre on its top surface, world frame; y points down
     plaster = rng.random() < 0.6
     planes: list[Plane] = []
     for _ in range(int(rng.integers(2, 6))):  # boxes of random size, stacked around the axis
@@ -360,7 +361,8 @@ def object_scene(rng: np.random.Generator) -> Scene:
                 planes.append(_face(rng, centre + sign * half[k] * axes[k], axes[i], axes[j],
                                     [half[i], half[j]], 2 * max(half[i], half[j]) / 512, contrast))
     # The turntable (a dark square under the object) and the backdrop (near black, unbounded).
-    planes.append(_face(rng, axis_pt + [0, 0.002, 0], [1.0, 0, 0], [0, 0, 1.0],
+    # World frame: the turntable's axis is the y axis (pointing down), its top surface at y = 0.
+    planes.append(_face(rng, [0, 0.002, 0], [1.0, 0, 0], [0, 0, 1.0],
                         [scale * 1.5, scale * 1.5], 3 * scale / 512, rng.uniform(0.1, 0.5),
                         dark=rng.uniform(0.6, 0.9)))
     back = _face(rng, [0, 0, 0], [1.0, 0, 0], [0, 1.0, 0], [np.inf, np.inf], dist / 300,
