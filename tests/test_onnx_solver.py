@@ -105,9 +105,9 @@ def test_weighted_eight_point_solvers_agree() -> None:
         weighted_eight_point(x, logits, solver="svd")
 
 
-# slow: its own dynamo export of the unrolled sweeps (161 s of a 20-minute suite on an AMD EPYC
-# with onnxscript's rewriter, which vsmatch.export.tidy now leaves out);
-# the default run exports the whole network with this solver in test_onnx_export.py.
+# slow: its own dynamo export of the unrolled sweeps (74 s on an AMD EPYC with vsmatch.export.tidy,
+# 161 s with onnxscript's rewriter); the default run exports the whole network with this solver
+# in test_onnx_export.py.
 @pytest.mark.slow
 def test_jacobi_exports_to_plain_onnx(tmp_path: Path) -> None:
     """The solver alone, exported with a dynamic N: standard operators only, and onnxruntime
