@@ -142,6 +142,8 @@ def test_official_dump_reader(tmp_path):
     assert it["img1"].shape == (3, 120, 160)
     K0, K1 = d.intrinsics(0)
     assert K0[0, 0] == 300 and K0[1, 1] == 301 and K0[0, 2] == 160 and K1[1, 2] == 119
+    np.testing.assert_array_equal(d[0]["K0"], K0)  # the items carry them (train --label-px)
+    np.testing.assert_array_equal(d[0]["K1"], K1)
     # The trainer reads it as any other source.
     from vsmatch.train import open_source
 

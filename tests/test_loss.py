@@ -3,10 +3,18 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
-from vsmatch.model.loss import LossConfig, MatchLoss, classification_term, essential_term, stage_labels
+from vsmatch.model.loss import (
+    LossConfig,
+    MatchLoss,
+    classification_term,
+    essential_term,
+    label_threshold,
+    stage_labels,
+)
 
 
 def _sig(z: float) -> float:
@@ -100,3 +108,28 @@ def test_gradients_flow_to_logits_and_e_hat_only_when_on():
     out2, y2, vp2 = _fake_out()
     loss(out2, y2, vp2, step=1)[0].backward()
     assert out2["e_hat"].grad is not None and out2["e_hat"].grad.abs().sum() > 0
+
+
+def test_label_threshold_in_pixels_is_the_official_term_at_that_threshold():
+    # (P / f)^2 at the mean focal length of both cameras.
+    K0 = [[1000.0, 0, 320], [0, 1000.0, 240], [0, 0, 1]]
+    K1 = [[3000.0, 0, 320], [0, 3000.0, 240], [0, 0, 1]]
+    assert label_threshold(K0, K1, 2.0) == pytest.approx((2.0 / 2000.0) ** 2, rel=1e-12)
+    with pytest.raises(ValueError, match="focal"):
+        label_threshold(np.zeros((3, 3)), np.zeros((3, 3)), 2.0)
+    # A per-sample threshold th equals the official term on d scaled by 1e-4 / th, row by row:
+    # the labels, the class balance and the temperature all follow the threshold.
+    out, y, vp = _fake_out(B=2, N=8)
+    th = torch.tensor([4e-6, 2.5e-4], dtype=torch.float64)
+    labels = stage_labels(out, y)
+    for logit, d in zip(out["logits"], labels):
+        got = classification_term(logit, d, th[:, None]).item()
+        rows = [classification_term(logit[b:b + 1], d[b:b + 1] * (1e-4 / th[b])).item() for b in range(2)]
+        assert got == pytest.approx(sum(rows) / 2, rel=1e-9)
+    loss = MatchLoss(LossConfig(essential_warmup=100))
+    _, t_th = loss(out, y, vp, step=0, th=th)
+    _, t_off = loss(out, y, vp, step=0)
+    assert t_th["cls0"] == pytest.approx(classification_term(out["logits"][0], y, th[:, None]).item())
+    assert t_th["cls0"] != pytest.approx(t_off["cls0"])  # the threshold reaches the loss
+    assert MatchLoss()(out, y, vp, step=0, th=torch.full((2,), 1e-4, dtype=torch.float64))[1]["cls"] == \
+        pytest.approx(t_off["cls"], rel=1e-12)  # 1e-4 per sample is the official loss

@@ -202,3 +202,27 @@ def test_cosine_schedule_and_essential_weight_in_a_run(tiny_cache, tmp_path):
     assert [float(r["lr"]) for r in rows] == pytest.approx(want)
     with pytest.raises(InputError, match="schedule"):
         Trainer(_cfg(tiny_cache, tmp_path / "bad", lr_schedule="step"))
+
+
+def test_label_px_sets_each_pairs_threshold_from_its_focal_length(tiny_cache, tmp_path):
+    """--label-px P: each pair's labels are d < (P / f)^2 (its own K), passed to the loss as th;
+    a source without intrinsics is refused with a clear error, not a wrong threshold."""
+    from vsmatch.data.cache import PairCache
+    from vsmatch.model.loss import label_threshold
+
+    cache = PairCache.open(tiny_cache)
+    items = [cache[0], cache[1]]
+    b = collate(items, None, np.random.default_rng(0), label_px=2.0)
+    want = [label_threshold(it["K0"], it["K1"], 2.0) for it in items]
+    assert b["th"].tolist() == pytest.approx(want, rel=1e-12)
+    f = 0.25 * (items[0]["K0"][0, 0] + items[0]["K0"][1, 1] + items[0]["K1"][0, 0] + items[0]["K1"][1, 1])
+    assert want[0] == pytest.approx((2.0 / f) ** 2)
+    assert "th" not in collate(items, None, np.random.default_rng(0))  # official default: 1e-4
+    bare = [{k: v for k, v in it.items() if k not in ("K0", "K1")} for it in items]
+    with pytest.raises(InputError, match="intrinsics"):
+        collate(bare, None, np.random.default_rng(0), label_px=2.0)
+    # In a run: the same first batch, a different classification loss than the official labels.
+    train(_cfg(tiny_cache, tmp_path / "px", steps=1, label_px=2.0))
+    train(_cfg(tiny_cache, tmp_path / "off", steps=1))
+    px, off = _rows(tmp_path / "px" / "log.csv")[0], _rows(tmp_path / "off" / "log.csv")[0]
+    assert px["ess"] == off["ess"] and px["cls"] != off["cls"]

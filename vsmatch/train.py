@@ -49,7 +49,7 @@ from torch import Tensor
 
 from vsmatch.data.cache import ConcatCache, PairCache
 from vsmatch.errors import InputError, VsmatchError
-from vsmatch.model.loss import LossConfig, MatchLoss
+from vsmatch.model.loss import LossConfig, MatchLoss, label_threshold
 
 __all__ = ["TrainConfig", "Trainer", "open_source", "DataStream", "collate", "train", "validate",
            "save_weights", "save_snapshot", "load_state", "parameter_digest", "scheduled_lr"]
@@ -96,6 +96,7 @@ class TrainConfig:
     lr_warmup: int = 100  # steps of linear lr warm-up after a --resume-from snapshot
     lr_schedule: str = "constant"  # LR_SCHEDULES: constant (official) or cosine decay to 0 at `steps`
     essential_weight: float = 0.5  # weight of the essential term (official 0.5)
+    label_px: float | None = None  # None: the official label d < 1e-4; else d < (label_px / f)^2
 
     def resolved_lr(self, world: int) -> float:
         return self.lr if self.lr is not None else 1e-3 * self.batch * world / 32
@@ -184,9 +185,11 @@ class DataStream:
 
 
 def collate(items: Sequence[dict], num_points: int | None, rng: np.random.Generator,
-            side_inputs: Sequence[str] = ()) -> dict[str, Tensor]:
+            side_inputs: Sequence[str] = (), label_px: float | None = None) -> dict[str, Tensor]:
     """Stack pairs into a batch: x (B,1,N,4+k), y (B,N), virt (B,400,4), img0/img1 (B,3,120,160);
     the k columns after the coordinates are ``side_inputs`` (:func:`vsmatch.side.side_array`).
+    With ``label_px``, also th (B,): each pair's label threshold on y
+    (:func:`vsmatch.model.loss.label_threshold`, from its K0, K1).
 
     N = the batch's minimum N (official collate_fn), capped at ``num_points``; a pair with more
     points is subsampled without replacement (a batch of one at its own N is left untouched,
@@ -212,6 +215,12 @@ def collate(items: Sequence[dict], num_points: int | None, rng: np.random.Genera
         "img0": torch.from_numpy(np.stack([it["img0"] for it in items]).astype(np.float32)),
         "img1": torch.from_numpy(np.stack([it["img1"] for it in items]).astype(np.float32)),
     }
+    if label_px is not None:
+        if any("K0" not in it or "K1" not in it for it in items):
+            raise InputError("--label-px needs each pair's intrinsics (K0, K1); "
+                             "this source has none (an official dump without f1s/cx1s)")
+        batch["th"] = torch.tensor([label_threshold(it["K0"], it["K1"], label_px) for it in items],
+                                   dtype=torch.float64)
     return batch
 
 
@@ -590,10 +599,10 @@ class Trainer:
         idx = self.stream.batch_indices(self.step, cfg.batch, self.rank, self.world)
         items = [self.stream.data[i] for i in idx]
         b = collate(items, cfg.num_points, np.random.default_rng([cfg.seed, self.step, self.rank]),
-                    self.side_inputs)
+                    self.side_inputs, cfg.label_px)
         b = {k: v.to(self.device) for k, v in b.items()}
         res = self.model(b["x"], b["img0"], b["img1"])
-        loss, terms = self.loss_fn(res, b["y"], b["virt"], self.step)
+        loss, terms = self.loss_fn(res, b["y"], b["virt"], self.step, b.get("th"))
         ok = torch.tensor([1.0 if math.isfinite(terms["total"]) else 0.0], device=self.device)
         if self.distributed:
             dist.all_reduce(ok, op=dist.ReduceOp.MIN)

@@ -120,6 +120,14 @@ class OfficialDump:
                 Ks.append(np.eye(3))
         return Ks[0], Ks[1]
 
+    def _known_intrinsics(self, i: int) -> dict[str, np.ndarray]:
+        """{"K0", "K1"} when the dump stores focal lengths and centres, else {}."""
+        f = self._file()
+        if all(key in f for key in ("f1s", "cx1s", "f2s", "cx2s")):
+            K0, K1 = self.intrinsics(i)
+            return {"K0": K0, "K1": K1}
+        return {}
+
     def image_paths(self, i: int) -> tuple[Path, Path]:
         if not self.has_images:
             raise InputError(
@@ -142,8 +150,8 @@ class OfficialDump:
         return img
 
     def __getitem__(self, i: int) -> dict:
-        """Pair i: xs (N,4) f32, ys (N,) f32, virt (400,4) f32, E, R, t, img0/img1
-        (3,120,160) f32 0-255, name0, name1 (the stored image paths)."""
+        """Pair i: xs (N,4) f32, ys (N,) f32, virt (400,4) f32, E, R, t, K0, K1 (when stored),
+        img0/img1 (3,120,160) f32 0-255, name0, name1 (the stored image paths)."""
         if not 0 <= i < len(self):
             raise IndexError(i)
         f, k = self._file(), self.keys[i]
@@ -165,6 +173,7 @@ class OfficialDump:
             "E": E,
             "R": R,
             "t": t / np.linalg.norm(t),
+            **self._known_intrinsics(i),
             "img0": self._model_image(p0),
             "img1": self._model_image(p1),
             "name0": str(p0),

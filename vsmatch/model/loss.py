@@ -13,6 +13,16 @@ This is the official ``models/loss.py`` (itself CLNet's ``MatchLoss``), referenc
   ``e_hat``, clamped at 0.1, mean over B*400.
 * **Total** (§4.3): ``1.0 * L_cls + 0.5 * L_e`` once ``step >= essential_warmup``.
 
+Label threshold in pixels (an option; the official 1e-4 by default)
+--------------------------------------------------------------------
+1e-4 is a squared distance in *normalised* units, so its size in pixels is f·1e-2: about 7 px on
+KITTI (f 719), 14 px on Strecha at 1536 px wide (f 1380) and 33 px on Middlebury dino (f 3310),
+where it labels ~577 of 2000 matches correct when ~125 lie within 1 px, and the eight-point on
+that labelled set misses the pose by 82° (median; 3.9° within 2 px). ``MatchLoss`` therefore
+takes an optional per-sample threshold ``th`` (B,): training with ``--label-px P`` passes
+``(P / f)²`` with f the pair's mean focal length (:func:`label_threshold`), the same P pixels on
+every source. The temperature keeps its official form with that threshold in place of 1e-4.
+
 Warm-up counted in real iterations
 ----------------------------------
 The official trainer feeds the loss a buggy step counter (reference §4.3): it starts each epoch
@@ -37,7 +47,8 @@ from torch import Tensor
 
 from vsmatch.geometry import symmetric_epipolar_distance
 
-__all__ = ["MatchLoss", "LossConfig", "stage_labels", "classification_term", "essential_term"]
+__all__ = ["MatchLoss", "LossConfig", "stage_labels", "classification_term", "essential_term",
+           "label_threshold"]
 
 
 @dataclass(frozen=True)
@@ -63,10 +74,22 @@ def stage_labels(out: dict, y: Tensor) -> list[Tensor]:
     return [y, y, y1, y1, y2]
 
 
-def classification_term(logit: Tensor, d: Tensor, th: float = 1e-4) -> Tensor:
+def label_threshold(K0, K1, pixels: float) -> float:
+    """The squared normalised distance that is ``pixels`` px at the pair's mean focal length.
+
+    K0, K1: (3,3) intrinsics (f = mean of fx, fy of both); the label is ``d < (pixels / f)**2``.
+    """
+    f = 0.25 * (float(K0[0][0]) + float(K0[1][1]) + float(K1[0][0]) + float(K1[1][1]))
+    if not f > 0:
+        raise ValueError(f"a label threshold in pixels needs a positive focal length, got {f}")
+    return (float(pixels) / f) ** 2
+
+
+def classification_term(logit: Tensor, d: Tensor, th: float | Tensor = 1e-4) -> Tensor:
     """One logit set's balanced, temperature-scaled BCE (reference §4.1).
 
-    logit: (B,n) raw logits; d: (B,n) ground-truth squared symmetric epipolar distances.
+    logit: (B,n) raw logits; d: (B,n) ground-truth squared symmetric epipolar distances;
+    th: the label threshold, a float or one per sample (B,1).
     Returns a scalar: mean over B*n of BCE_with_logits(tau * logit, d < th, pos_weight).
     """
     is_pos = (d < th).to(logit.dtype)
@@ -97,7 +120,8 @@ class MatchLoss:
 
     out: model output dict with ``logits`` (5 tensors), ``idx_prune1``, ``idx_prune2_orig``,
     ``e_hat`` (B,9); y: (B,N) ground-truth distances; virtual_points: (B,400,4); step: number of
-    optimiser steps already taken (real iterations, see the module docstring).
+    optimiser steps already taken (real iterations, see the module docstring); th: optional
+    label thresholds (B,) on y, one per pair (default: ``cfg.obj_geod_th`` for all).
     ``terms`` holds detached scalars: ``cls`` (summed classification), ``cls0``..``cls4`` (per
     set), ``ess`` (the essential term, computed and logged even before it is switched on),
     ``ess_on`` (1.0 / 0.0) and ``total``.
@@ -108,14 +132,15 @@ class MatchLoss:
         self.cfg = LossConfig(**{**base.__dict__, **overrides}) if overrides else base
 
     def __call__(
-        self, out: dict, y: Tensor, virtual_points: Tensor, step: int
+        self, out: dict, y: Tensor, virtual_points: Tensor, step: int, th: Tensor | None = None
     ) -> tuple[Tensor, dict[str, float]]:
         cfg = self.cfg
         labels = stage_labels(out, y)
+        th_b = cfg.obj_geod_th if th is None else th.to(y.dtype).reshape(-1, 1)
         terms: dict[str, float] = {}
         cls = torch.zeros((), dtype=out["logits"][0].dtype, device=y.device)
         for i, (logit, d) in enumerate(zip(out["logits"], labels)):
-            t = classification_term(logit, d, cfg.obj_geod_th)
+            t = classification_term(logit, d, th_b)
             terms[f"cls{i}"] = float(t.detach())
             cls = cls + t
         ess = essential_term(out["e_hat"], virtual_points, cfg.ess_loss_margin)
