@@ -1,7 +1,7 @@
 """VSFormer forward speed at N correspondences: the official code, ours in every precision, ONNX.
 
     python bench/model_speed.py [--official DIR] [--onnx FILE] [--sizes 2000] [--repeats 7]
-                                [--threads 1] [--weights FILE.pth] [--no-reference]
+                                [--threads 1] [--weights FILE.pth] [--no-reference] [--floor]
 
 Everything runs in one process, on the same synthetic pair (``vsmatch.export.sample_input``),
 with the same weights, alternating between the candidates on every repeat, so that the load of
@@ -17,6 +17,14 @@ this shared machine hits them alike:
   bf16 row also reports how much of the float32 kept set it keeps (the accuracy check's first
   half; the held-out AUC half is ``bench/precision_check.py``).
 * ``onnx``: ``OnnxPruner(--onnx FILE)`` when a graph is given (its own weights; speed only).
+
+``--floor`` adds what bounds any float32 implementation of this network on this CPU: one
+float32 forward is profiled (``torch.profiler``, shapes recorded), every matrix product in it
+(``mm``, ``bmm``, ``addmm``, the fused attention) is run again alone at its own shapes, and
+their medians are summed with the profiled time of the image convolutions: the forward's GEMM
+time with every other operation (norms, activations, top-k, gathers) costing nothing.
+``official / floor`` is then the most that fusing or removing everything but the products
+could gain over the official code in the same precision.
 
 The weights: ``--weights`` (an official-format ``.pth``; default the random official-format
 fixture) go into both the official model and ours.  Times: median CPU time of the process
@@ -62,6 +70,55 @@ def official_model(folder: Path, weights: Path):
     return net
 
 
+_GEMMS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::_scaled_dot_product_flash_attention_for_cpu")
+_CONVS = ("aten::mkldnn_convolution",)
+
+
+def _replay(name: str, shapes: list) -> object:
+    """A closure running op ``name`` alone on fresh random float32 tensors of ``shapes``."""
+    t = [torch.randn(*s) if s else None for s in shapes]
+    if name == "aten::mm":
+        return lambda: torch.mm(t[0], t[1])
+    if name == "aten::bmm":
+        return lambda: torch.bmm(t[0], t[1])
+    if name == "aten::addmm":
+        return lambda: torch.addmm(t[0], t[1], t[2])
+    return lambda: torch.nn.functional.scaled_dot_product_attention(t[0], t[1], t[2])
+
+
+def gemm_floor_ms(forward, repeats: int) -> dict:
+    """The float32 GEMM floor of ``forward()`` (see the module docstring): ms per forward.
+
+    Returns {"floor_ms", "gemm_ms", "conv_ms", "gemm_gflop", "ops"}; gemm_ms is the sum of
+    the replayed products' median wall times, conv_ms the convolutions' profiled time.
+    """
+    from torch.profiler import ProfilerActivity, profile
+
+    with torch.inference_mode():
+        forward()
+        with profile(activities=[ProfilerActivity.CPU], record_shapes=True, with_flops=True) as prof:
+            forward()
+    events = [e for e in prof.events() if e.name in _GEMMS + _CONVS]
+    conv_ms = sum(e.cpu_time_total for e in events if e.name in _CONVS) / 1e3
+    gflop = sum((e.flops or 0) for e in events if e.name in _GEMMS) / 1e9
+    gemm_ms, count = 0.0, 0
+    with torch.inference_mode():
+        cache: dict = {}
+        for e in events:
+            if e.name not in _GEMMS:
+                continue
+            key = (e.name, str(e.input_shapes))
+            if key not in cache:
+                fn = _replay(e.name, [list(s) for s in e.input_shapes[:3]])
+                fn()
+                cache[key] = statistics.median(_timed(fn)[1] for _ in range(repeats))
+            gemm_ms += 1e3 * cache[key]
+            count += 1
+    return {"floor_ms": gemm_ms + conv_ms, "gemm_ms": gemm_ms, "conv_ms": conv_ms,
+            "gemm_gflop": gflop, "ops": count,
+            "gemm_gflops_per_s": gflop / (gemm_ms / 1e3) if gemm_ms else None}
+
+
 def _timed(fn) -> tuple[float, float]:
     c, w = time.process_time(), time.perf_counter()
     fn()
@@ -77,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--no-reference", action="store_true", help="skip our plain eager path")
+    ap.add_argument("--floor", action="store_true", help="also measure the float32 GEMM floor")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     tune_malloc()
@@ -135,6 +193,12 @@ def main(argv: list[str] | None = None) -> int:
             row["wall_speedup_vs_official"] = {k: round(row["wall_ms"]["official"] / v, 2)
                                                for k, v in row["wall_ms"].items() if k != "official"}
         row["cpu_ratio_vs_fp32"] = {k: round(v / row["cpu_ms"]["fp32"], 2) for k, v in row["cpu_ms"].items()}
+        if args.floor:
+            fl = gemm_floor_ms(lambda: fp32.net(xt[:, 0], t0, t1), args.repeats)
+            row["floor"] = {k: v if isinstance(v, int) or v is None else round(v, 2) for k, v in fl.items()}
+            if "official" in row["wall_ms"]:
+                row["floor"]["official_over_floor"] = round(
+                    row["wall_ms"]["official"] / row["floor"]["floor_ms"], 2)
         rows.append(row)
         print(f"N = {n}: median CPU ms (wall ms) per forward")
         for k in cands:
@@ -143,6 +207,14 @@ def main(argv: list[str] | None = None) -> int:
                 line += f"  {row['cpu_speedup_vs_official'][k]:5.2f}x faster than official (CPU time)"
             print(line)
         print(f"  bf16 keeps {100 * agree:.1f} % of the float32 kept set")
+        if args.floor:
+            fl = row["floor"]
+            print(f"  float32 GEMM floor: {fl['floor_ms']:.1f} ms ({fl['ops']} products, "
+                  f"{fl['gemm_gflop']:.2f} GFLOP at {fl['gemm_gflops_per_s']:.0f} GFLOP/s alone, "
+                  f"+ {fl['conv_ms']:.1f} ms of convolutions)")
+            if "official_over_floor" in fl:
+                print(f"  official / floor: {fl['official_over_floor']:.2f}x: the most any float32 "
+                      f"implementation of this arithmetic could gain here (wall)")
     print(json.dumps({
         "bench": "model_speed", "cpu": cpu_description(), "threads": args.threads,
         "load_average_start": round(load, 2), "load_average_end": round(os.getloadavg()[0], 2),

@@ -262,10 +262,27 @@ def test_model_speed_bench_runs(repo_root):
     import sys
 
     r = subprocess.run(
-        [sys.executable, str(repo_root / "bench" / "model_speed.py"), "--sizes", "64", "--repeats", "1"],
+        [sys.executable, str(repo_root / "bench" / "model_speed.py"), "--sizes", "64", "--repeats", "1",
+         "--floor"],
         capture_output=True, text=True, timeout=600, cwd=str(repo_root),
     )
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout.strip().splitlines()[-1])
-    row = summary["results"][0]
-    assert row["N"] == 64 and row["gflop"] > 0 and row["peak_rss_mb"] > 0 and row["speedup_vs_reference"] > 0
+    row = summary["rows"][0]
+    assert row["N"] == 64 and row["wall_ms"]["fp32"] > 0 and row["cpu_ratio_vs_fp32"]["fp32"] == 1.0
+    assert row["floor"]["ops"] > 0 and row["floor"]["gemm_gflop"] > 0 and row["floor"]["floor_ms"] > 0
+
+
+def test_gemm_floor_counts_and_replays_every_product(repo_root):
+    """bench/model_speed.py --floor: the products of a forward are found with their shapes
+    (FLOPs as counted by hand) and replayed alone; other operations are left out."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("model_speed", repo_root / "bench" / "model_speed.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    a, b, c = torch.randn(64, 32), torch.randn(32, 16), torch.randn(3, 8, 5)
+    fl = bench.gemm_floor_ms(lambda: (torch.mm(a, b).relu(), torch.bmm(c, c.transpose(1, 2))), repeats=3)
+    assert fl["ops"] == 2
+    assert fl["gemm_gflop"] == pytest.approx((2 * 64 * 32 * 16 + 2 * 3 * 8 * 5 * 8) / 1e9)
+    assert fl["conv_ms"] == 0 and fl["floor_ms"] == pytest.approx(fl["gemm_ms"]) and fl["gemm_ms"] > 0
