@@ -24,7 +24,10 @@ float32 forward is profiled (``torch.profiler``, shapes recorded), every matrix 
 their medians are summed with the profiled time of the image convolutions: the forward's GEMM
 time with every other operation (norms, activations, top-k, gathers) costing nothing.
 ``official / floor`` is then the most that fusing or removing everything but the products
-could gain over the official code in the same precision.
+could gain over the official code in the same precision.  The products are small (2000 x 128
+by 128 x 128 and the like) and run below the CPU's best rate, so the bench also times one
+2048^3 product (``peak_gflops_per_s``) and gives ``floor_at_peak_ms``: the same FLOPs at that
+rate, the bound even a perfect kernel for these shapes could not beat.
 
 The weights: ``--weights`` (an official-format ``.pth``; default the random official-format
 fixture) go into both the official model and ours.  Times: median CPU time of the process
@@ -114,9 +117,13 @@ def gemm_floor_ms(forward, repeats: int) -> dict:
                 cache[key] = statistics.median(_timed(fn)[1] for _ in range(repeats))
             gemm_ms += 1e3 * cache[key]
             count += 1
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    torch.mm(a, b)
+    peak = 2 * 2048**3 / 1e9 / statistics.median(_timed(lambda: torch.mm(a, b))[1] for _ in range(repeats))
     return {"floor_ms": gemm_ms + conv_ms, "gemm_ms": gemm_ms, "conv_ms": conv_ms,
             "gemm_gflop": gflop, "ops": count,
-            "gemm_gflops_per_s": gflop / (gemm_ms / 1e3) if gemm_ms else None}
+            "gemm_gflops_per_s": gflop / (gemm_ms / 1e3) if gemm_ms else None,
+            "peak_gflops_per_s": peak, "floor_at_peak_ms": 1e3 * gflop / peak + conv_ms}
 
 
 def _timed(fn) -> tuple[float, float]:
@@ -197,8 +204,8 @@ def main(argv: list[str] | None = None) -> int:
             fl = gemm_floor_ms(lambda: fp32.net(xt[:, 0], t0, t1), args.repeats)
             row["floor"] = {k: v if isinstance(v, int) or v is None else round(v, 2) for k, v in fl.items()}
             if "official" in row["wall_ms"]:
-                row["floor"]["official_over_floor"] = round(
-                    row["wall_ms"]["official"] / row["floor"]["floor_ms"], 2)
+                for k in ("floor_ms", "floor_at_peak_ms"):
+                    row["floor"][f"official_over_{k[:-3]}"] = round(row["wall_ms"]["official"] / fl[k], 2)
         rows.append(row)
         print(f"N = {n}: median CPU ms (wall ms) per forward")
         for k in cands:
@@ -211,10 +218,12 @@ def main(argv: list[str] | None = None) -> int:
             fl = row["floor"]
             print(f"  float32 GEMM floor: {fl['floor_ms']:.1f} ms ({fl['ops']} products, "
                   f"{fl['gemm_gflop']:.2f} GFLOP at {fl['gemm_gflops_per_s']:.0f} GFLOP/s alone, "
-                  f"+ {fl['conv_ms']:.1f} ms of convolutions)")
+                  f"+ {fl['conv_ms']:.1f} ms of convolutions); at the {fl['peak_gflops_per_s']:.0f} "
+                  f"GFLOP/s of a 2048^3 product: {fl['floor_at_peak_ms']:.1f} ms")
             if "official_over_floor" in fl:
-                print(f"  official / floor: {fl['official_over_floor']:.2f}x: the most any float32 "
-                      f"implementation of this arithmetic could gain here (wall)")
+                print(f"  official / floor: {fl['official_over_floor']:.2f}x (at peak "
+                      f"{fl['official_over_floor_at_peak']:.2f}x): the most any float32 implementation "
+                      f"of this arithmetic could gain over the official code here (wall)")
     print(json.dumps({
         "bench": "model_speed", "cpu": cpu_description(), "threads": args.threads,
         "load_average_start": round(load, 2), "load_average_end": round(os.getloadavg()[0], 2),

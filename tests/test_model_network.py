@@ -286,3 +286,5 @@ def test_gemm_floor_counts_and_replays_every_product(repo_root):
     assert fl["ops"] == 2
     assert fl["gemm_gflop"] == pytest.approx((2 * 64 * 32 * 16 + 2 * 3 * 8 * 5 * 8) / 1e9)
     assert fl["conv_ms"] == 0 and fl["floor_ms"] == pytest.approx(fl["gemm_ms"]) and fl["gemm_ms"] > 0
+    assert fl["peak_gflops_per_s"] > 0
+    assert fl["floor_at_peak_ms"] == pytest.approx(1e3 * fl["gemm_gflop"] / fl["peak_gflops_per_s"])
