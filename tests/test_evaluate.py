@@ -310,3 +310,24 @@ def test_network_results_do_not_depend_on_workers(shared_data: Path) -> None:
             assert ra["failure"] is None and ra["err_R"] is not None
             for k in ("err_R", "err_t", "num_inliers", "precision", "recall"):
                 assert ra[k] == rb[k], (m, k, ra[k], rb[k])
+
+
+def test_paired_auc_difference_cancels_what_both_share_and_brackets_the_gain():
+    from vsmatch.evaluate import paired_auc_difference
+
+    rng = np.random.default_rng(0)
+    a = {"s1": list(rng.uniform(0, 10, 40)), "s2": list(rng.uniform(0, 10, 30))}
+    same = paired_auc_difference(a, a, resamples=200)
+    assert same["diff"] == same["lo"] == same["hi"] == 0.0 and same["wins"] == same["losses"] == 0
+    # B halves every error: a sure gain, its interval above zero, every pair won.
+    b = {k: [e / 2 for e in v] for k, v in a.items()}
+    d = paired_auc_difference(a, b, resamples=200)
+    want = np.mean([pose_auc(b[k], (5.0,))[0] - pose_auc(a[k], (5.0,))[0] for k in a])
+    assert d["diff"] == pytest.approx(want) and 0 < d["lo"] <= d["diff"] <= d["hi"]
+    assert d["wins"] == 70 and d["losses"] == 0 and type(d["wins"]) is int  # JSON-ready
+    # Failures count (inf), and the pairs must match.
+    assert paired_auc_difference({"s": [1.0, None]}, {"s": [1.0, 1.0]}, resamples=10)["wins"] == 1
+    with pytest.raises(ValueError, match="pairs"):
+        paired_auc_difference({"s": [1.0]}, {"s": [1.0, 2.0]})
+    with pytest.raises(ValueError, match="sources"):
+        paired_auc_difference({"s": [1.0]}, {"t": [1.0]})

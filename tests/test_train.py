@@ -226,3 +226,33 @@ def test_label_px_sets_each_pairs_threshold_from_its_focal_length(tiny_cache, tm
     train(_cfg(tiny_cache, tmp_path / "off", steps=1))
     px, off = _rows(tmp_path / "px" / "log.csv")[0], _rows(tmp_path / "off" / "log.csv")[0]
     assert px["ess"] == off["ess"] and px["cls"] != off["cls"]
+
+
+def test_compare_tool_pairs_two_weights_on_the_same_validation_pairs(tiny_cache, tmp_path):
+    """training/compare.py: per-pair errors of each weights file (kept in --errors-dir), the
+    second compared with the first; a file against itself differs by exactly zero."""
+    import importlib.util
+    import json
+
+    from vsmatch.model import VSFormer
+
+    spec = importlib.util.spec_from_file_location("compare", REPO / "training" / "compare.py")
+    compare = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(compare)
+    torch.manual_seed(0)
+    a = save_weights(VSFormer().eval(), tmp_path / "a.safetensors")
+    torch.manual_seed(1)
+    b = save_weights(VSFormer().eval(), tmp_path / "b.safetensors")
+    import contextlib
+    import io
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert compare.main([str(a), str(a), str(b), "--val", str(tiny_cache),
+                             "--errors-dir", str(tmp_path / "errs"), "--resamples", "20"]) == 0
+    rows = json.loads(out.getvalue().strip().splitlines()[-1])["compare"]
+    assert [r["weights"] for r in rows] == [str(a), str(a), str(b)]
+    same = rows[1]["kept_poselib"]["vs_first"]
+    assert same["diff"] == same["lo"] == same["hi"] == 0.0
+    assert "vs_first" in rows[2]["e_hat"] and "vs_first" not in rows[0]["e_hat"]
+    assert len(list((tmp_path / "errs").glob("*.json"))) == 2  # one file of errors per weights file

@@ -8,6 +8,7 @@
 # or LOSO_SYNTH (a --data list); LOSO_TAG names the runs, LOSO_ONLY picks some of them, e.g.
 #   LOSO_SYNTH=cache/synth_hard2_train.h5,cache/synth_object_train.h5 LOSO_TAG=_upright \
 #   LOSO_ONLY=no_dino sh training/loso.sh 250
+# LOSO_ARGS adds vsmatch train options to every run (e.g. LOSO_ARGS="--label-px 2").
 # Outputs: runs/loso${LOSO_TAG}_{all,no_strecha,no_dino}/ and out/loso${LOSO_TAG}_*/ (reports).
 cd "$(dirname "$0")/.." || exit 1
 export OMP_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE
@@ -24,7 +25,7 @@ run() {  # NAME DATA
   case " $ONLY " in *" $1 "*) ;; *) return 0 ;; esac
   vsmatch train --data "$2" --val "$VAL" --out "runs/loso${TAG}_$1" --steps "$STEPS" --batch 4 \
     --num-points 1000 --side-inputs ratio,mutual --select kept_poselib --val-every 250 \
-    --val-pairs 0 --save-every 25 --threads 1 --seed 2 --resume || exit 1
+    --val-pairs 0 --save-every 25 --threads 1 --seed 2 --resume ${LOSO_ARGS:-} || exit 1
   sh training/eval_heldout.sh "runs/loso${TAG}_$1/best.safetensors" "out/loso${TAG}_$1" vsformer+poselib
 }
 run all "$SYN,$S,$K,$D,$F"

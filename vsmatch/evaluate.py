@@ -80,6 +80,42 @@ def pose_auc(errors: Iterable[float | None], thresholds: Sequence[float] = AUC_T
     return aucs
 
 
+def paired_auc_difference(
+    a: dict[str, Sequence[float | None]],
+    b: dict[str, Sequence[float | None]],
+    threshold: float = 5.0,
+    resamples: int = 2000,
+    seed: int = 0,
+) -> dict[str, float]:
+    """How sure is "B beats A"? The mean over sources of AUC@threshold(B) - AUC@threshold(A)
+    and its 95 % paired bootstrap interval.
+
+    a, b: {source: per-pair errors}, the same pairs in the same order for both (failures None
+    or inf). Each resample draws every source's pairs with replacement, the same draw for A and
+    B, so what the two have in common (a pair that is hard for both) cancels. Returns
+    {"diff", "lo", "hi", "wins", "losses"} (fractions; wins / losses: pairs where B's error is
+    lower / higher than A's).
+    """
+    if a.keys() != b.keys():
+        raise ValueError(f"different sources: {sorted(a)} vs {sorted(b)}")
+    ea = {k: _as_errors(v) for k, v in a.items()}
+    eb = {k: _as_errors(v) for k, v in b.items()}
+    for k in ea:
+        if len(ea[k]) != len(eb[k]) or not len(ea[k]):
+            raise ValueError(f"source {k}: {len(ea[k])} vs {len(eb[k])} pairs (need the same, > 0)")
+
+    def diff(idx: dict[str, np.ndarray]) -> float:
+        return float(np.mean([pose_auc(eb[k][i], (threshold,))[0] - pose_auc(ea[k][i], (threshold,))[0]
+                              for k, i in idx.items()]))
+
+    rng = np.random.default_rng(seed)
+    boots = [diff({k: rng.integers(0, len(v), len(v)) for k, v in ea.items()}) for _ in range(resamples)]
+    lo, hi = np.quantile(boots, [0.025, 0.975])
+    both = [(x, y) for k in ea for x, y in zip(ea[k], eb[k])]
+    return {"diff": diff({k: np.arange(len(v)) for k, v in ea.items()}), "lo": float(lo), "hi": float(hi),
+            "wins": int(sum(y < x for x, y in both)), "losses": int(sum(y > x for x, y in both))}
+
+
 def accuracy_at(errors: Iterable[float | None], threshold: float) -> float:
     """Fraction of all pairs whose error is below ``threshold`` (failures count as misses)."""
     errs = _as_errors(errors)

@@ -52,7 +52,7 @@ from vsmatch.errors import InputError, VsmatchError
 from vsmatch.model.loss import LossConfig, MatchLoss, label_threshold
 
 __all__ = ["TrainConfig", "Trainer", "open_source", "DataStream", "collate", "train", "validate",
-           "save_weights", "save_snapshot", "load_state", "parameter_digest", "scheduled_lr"]
+           "save_weights", "save_snapshot", "validation_errors", "load_state", "parameter_digest", "scheduled_lr"]
 
 VAL_INLIER_TH = 3e-5  # official AUC-path inlier mask on y_hat (config.thr)
 # What picks best.safetensors: the network's own E ("e_hat", the official criterion) or PoseLib
@@ -252,26 +252,18 @@ def _pose_from_kept(it: dict, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 
 @torch.no_grad()
-def validate(net: torch.nn.Module, caches: Sequence[PairCache], max_pairs: int = 40,
-             device: str = "cpu") -> dict[str, dict[str, float]]:
-    """AUC@5/10/20 (fractions) per validation cache, of the network's own E and of PoseLib on
-    the matches the network keeps (``kp_auc5`` ..., the default method's robust stage).
-
-    Each pair at its full N, batch 1, eval mode. Network E: cheirality over the four candidates
-    of e_hat with the points y_hat < 3e-5 voting (the official AUC path); when fewer than 5
-    pass, the 10 % lowest-y_hat points vote instead (an untrained network rarely reaches 3e-5,
-    and a pair with no vote would otherwise only say "failure"). Returns {name: {auc5, auc10,
-    auc20, kp_auc5, kp_auc10, kp_auc20, pairs, median_err}} plus "mean" over the sources.
-    """
+def validation_errors(net: torch.nn.Module, caches: Sequence[PairCache], max_pairs: int = 40,
+                      device: str = "cpu") -> dict[str, dict[str, list[float]]]:
+    """Per-pair pose errors (degrees, inf for a failure) on each validation cache:
+    {name: {"e_hat": [...], "kept_poselib": [...]}}, in the pairs' order (see :func:`validate`)."""
     from vsmatch.errors import DegenerateGeometryError
-    from vsmatch.evaluate import pose_auc
     from vsmatch.geometry import pose_error_deg, pose_from_essential
     from vsmatch.runtime.torch_backend import scores_from_output
 
     was_training = net.training
     net.eval()
     side_inputs = net.config.side_inputs
-    res: dict[str, dict[str, float]] = {}
+    res: dict[str, dict[str, list[float]]] = {}
     try:
         for cache in caches:
             errs, kp_errs = [], []
@@ -295,14 +287,33 @@ def validate(net: torch.nn.Module, caches: Sequence[PairCache], max_pairs: int =
                     except (DegenerateGeometryError, VsmatchError, np.linalg.LinAlgError):
                         e = float("inf")
                     target.append(e if np.isfinite(e) else float("inf"))
-            a5, a10, a20 = pose_auc(errs)
-            k5, k10, k20 = pose_auc(kp_errs)
-            name = Path(cache.path).stem
-            res[name] = {"auc5": a5, "auc10": a10, "auc20": a20,
-                         "kp_auc5": k5, "kp_auc10": k10, "kp_auc20": k20, "pairs": float(len(errs)),
-                         "median_err": float(np.median(errs)) if errs else float("inf")}
+            res[Path(cache.path).stem] = {"e_hat": errs, "kept_poselib": kp_errs}
     finally:
         net.train(was_training)
+    return res
+
+
+def validate(net: torch.nn.Module, caches: Sequence[PairCache], max_pairs: int = 40,
+             device: str = "cpu") -> dict[str, dict[str, float]]:
+    """AUC@5/10/20 (fractions) per validation cache, of the network's own E and of PoseLib on
+    the matches the network keeps (``kp_auc5`` ..., the default method's robust stage).
+
+    Each pair at its full N, batch 1, eval mode. Network E: cheirality over the four candidates
+    of e_hat with the points y_hat < 3e-5 voting (the official AUC path); when fewer than 5
+    pass, the 10 % lowest-y_hat points vote instead (an untrained network rarely reaches 3e-5,
+    and a pair with no vote would otherwise only say "failure"). Returns {name: {auc5, auc10,
+    auc20, kp_auc5, kp_auc10, kp_auc20, pairs, median_err}} plus "mean" over the sources.
+    """
+    from vsmatch.evaluate import pose_auc
+
+    res: dict[str, dict[str, float]] = {}
+    for name, e in validation_errors(net, caches, max_pairs, device).items():
+        errs, kp_errs = e["e_hat"], e["kept_poselib"]
+        a5, a10, a20 = pose_auc(errs)
+        k5, k10, k20 = pose_auc(kp_errs)
+        res[name] = {"auc5": a5, "auc10": a10, "auc20": a20,
+                     "kp_auc5": k5, "kp_auc10": k10, "kp_auc20": k20, "pairs": float(len(errs)),
+                     "median_err": float(np.median(errs)) if errs else float("inf")}
     if res:
         keys = ("auc5", "auc10", "auc20", "kp_auc5", "kp_auc10", "kp_auc20")
         res["mean"] = {k: float(np.mean([v[k] for v in res.values()])) for k in keys}
