@@ -256,3 +256,35 @@ def test_compare_tool_pairs_two_weights_on_the_same_validation_pairs(tiny_cache,
     assert same["diff"] == same["lo"] == same["hi"] == 0.0
     assert "vs_first" in rows[2]["e_hat"] and "vs_first" not in rows[0]["e_hat"]
     assert len(list((tmp_path / "errs").glob("*.json"))) == 2  # one file of errors per weights file
+
+
+def test_e_diagnosis_reports_where_the_eight_point_weight_goes(tiny_cache, tmp_path):
+    """training/e_diagnosis.py on exact correspondences (60 of 100 correct): the eight-point on
+    every labelled match recovers the pose; the rest is well-formed for an untrained network."""
+    import importlib.util
+
+    from vsmatch.data.cache import PairCache
+    from vsmatch.model import VSFormer
+
+    rng = np.random.default_rng(4)
+    r0 = synth_one(11, 0)
+    recs = []
+    for _ in range(2):
+        A = rng.normal(size=(3, 3))
+        R = np.linalg.qr(A)[0] * np.sign(np.linalg.det(np.linalg.qr(A)[0]))
+        t = rng.normal(size=3)
+        X = np.c_[rng.uniform(-2, 2, (100, 2)), rng.uniform(4, 8, 100)]
+        X2 = X @ R.T + t
+        x1, x2 = X[:, :2] / X[:, 2:], X2[:, :2] / X2[:, 2:]
+        x2[60:] = x2[60:][rng.permutation(40)] + rng.normal(0, 0.2, (40, 2))
+        recs.append(make_record(np.c_[x1, x2], R, t, r0.K0, r0.K1, r0.img0, r0.img1))
+    exact = write_cache(tmp_path / "exact.h5", recs, source="test")
+
+    spec = importlib.util.spec_from_file_location("e_diagnosis", REPO / "training" / "e_diagnosis.py")
+    diag = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diag)
+    torch.manual_seed(0)
+    r = diag.diagnose(VSFormer().eval(), PairCache.open(exact), px=2.0)
+    assert r["pairs"] == 2 and 0.0 <= r["weight_within_px"] <= 1.0
+    assert r["all_labelled_err"] < 1.0  # exact labels: the plain eight-point is right
+    assert r["e_hat_err"] >= 0 and r["equal_weights_on_good_err"] >= 0

@@ -1,0 +1,94 @@
+"""Where the network's eight-point weight goes, and what the eight-point makes of it (issue 10:
+why ``vsformer``, the network's own E, fails on some sources).
+
+    python training/e_diagnosis.py WEIGHTS [CACHE.h5 ...] [--px 2]
+
+For every pair of each cache (default: the held-out validation caches), at its full N: the
+median over pairs of the pose error of the network's E (``e_hat``), the share of the
+eight-point weight on matches within ``--px`` pixels of the true geometry (symmetric epipolar
+distance at the pair's mean focal length), and the eight-point re-solved on the network's final
+matches within ``--px`` with the network's weights and with equal weights; and, for scale, on
+every labelled match within ``--px`` (no network). The last line is one JSON object.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+import torch
+
+from vsmatch.data.cache import PairCache
+from vsmatch.geometry import pose_error_deg, pose_from_essential, weighted_eight_point
+from vsmatch.model import load
+from vsmatch.model.loss import label_threshold
+from vsmatch.train import collate
+
+VAL = ("cache/strecha_val.h5", "cache/kitti_val.h5", "cache/middlebury_dino_val.h5")
+
+
+def _solve(x: np.ndarray, w: np.ndarray, vote: np.ndarray, it: dict) -> float:
+    """Pose error (degrees) of the eight-point on rows x (n,4) with weights w (n,)."""
+    lg = torch.stack([torch.full((len(w),), 40.0, dtype=torch.float64),  # sigmoid = 1
+                      torch.log(torch.from_numpy(w) + 1e-300)])[None]
+    E = weighted_eight_point(torch.from_numpy(x)[None], lg).reshape(3, 3).numpy()
+    R, t, _ = pose_from_essential(E, x[:, :2], x[:, 2:], mask=vote)
+    return pose_error_deg(R, t, it["R"], it["t"])
+
+
+def diagnose(net, cache: PairCache, px: float) -> dict[str, float]:
+    rows = []
+    with torch.inference_mode():
+        for i in range(len(cache)):
+            it = cache[i]
+            b = collate([it], None, np.random.default_rng(0), net.config.side_inputs)
+            out = net(b["x"], b["img0"], b["img1"])
+            x = it["xs"].astype(np.float64)
+            th = label_threshold(it["K0"], it["K1"], px)
+            l = out["w2"][0].double()
+            w = (torch.sigmoid(l[0]) * torch.exp(l[1])).numpy()
+            w = w / w.sum()
+            idx = out["idx_prune2_orig"][0].numpy()
+            good = it["ys"][idx] < th
+            yh = out["y_hat"][0].double().numpy()
+            vote = yh < th if (yh < th).sum() >= 5 else np.argsort(yh) < max(5, len(yh) // 10)
+            E = out["e_hat"][0].double().numpy().reshape(3, 3)
+            R, t, _ = pose_from_essential(E, x[:, :2], x[:, 2:], mask=vote)
+            all_good = it["ys"] < th
+            rows.append([
+                pose_error_deg(R, t, it["R"], it["t"]),
+                float(w[good].sum()),
+                _solve(x[idx][good], w[good], good[good], it) if good.sum() >= 8 else np.inf,
+                _solve(x[idx][good], np.ones(good.sum()), good[good], it) if good.sum() >= 8 else np.inf,
+                _solve(x[all_good], np.ones(all_good.sum()), all_good[all_good], it) if all_good.sum() >= 8 else np.inf,
+            ])
+    med = np.median(np.array(rows), axis=0)
+    return {"pairs": len(rows), "e_hat_err": med[0], "weight_within_px": med[1],
+            "net_weights_on_good_err": med[2], "equal_weights_on_good_err": med[3],
+            "all_labelled_err": med[4]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("weights")
+    ap.add_argument("caches", nargs="*", default=list(VAL))
+    ap.add_argument("--px", type=float, default=2.0)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    net = load(args.weights).eval()
+    res = {}
+    for path in args.caches:
+        r = diagnose(net, PairCache.open(path), args.px)
+        res[path] = r
+        print(f"{path}: {r['pairs']} pairs, median: network E {r['e_hat_err']:.1f} deg; "
+              f"{100 * r['weight_within_px']:.0f} % of its weight within {args.px:g} px; the eight-point "
+              f"on those matches {r['net_weights_on_good_err']:.1f} deg with the network's weights, "
+              f"{r['equal_weights_on_good_err']:.1f} deg with equal weights; on every labelled match "
+              f"{r['all_labelled_err']:.2f} deg")
+    print(json.dumps({"e_diagnosis": res, "weights": args.weights, "px": args.px}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
