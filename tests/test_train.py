@@ -288,3 +288,28 @@ def test_e_diagnosis_reports_where_the_eight_point_weight_goes(tiny_cache, tmp_p
     assert r["pairs"] == 2 and 0.0 <= r["weight_within_px"] <= 1.0
     assert r["all_labelled_err"] < 1.0  # exact labels: the plain eight-point is right
     assert r["e_hat_err"] >= 0 and r["equal_weights_on_good_err"] >= 0
+
+
+def test_virtual_points_over_the_matches_box(tiny_cache, tmp_path):
+    """--virtual-points matches: the essential loss's 400 points on a 20x20 grid over the box of
+    the pair's correspondences, on its true geometry; the box (-1,-1,1,1) is the official grid."""
+    from vsmatch.data.cache import PairCache, epipolar_distance_np, matches_extent, virtual_points
+    from vsmatch.train import Trainer
+
+    it = PairCache.open(tiny_cache)[0]
+    np.testing.assert_allclose(virtual_points(it["E"], (-1, -1, 1, 1)), virtual_points(it["E"]), atol=1e-6)
+    x0, y0, x1, y1 = matches_extent(it["xs"])
+    both = np.r_[it["xs"][:, :2], it["xs"][:, 2:]]
+    assert (x0, y0, x1, y1) == pytest.approx((*both.min(0), *both.max(0)), abs=1e-6)
+    b = collate([it], None, np.random.default_rng(0), virtual="matches")
+    v = b["virt"][0].numpy().astype(np.float64)
+    assert epipolar_distance_np(v, it["E"]).max() < 1e-9  # on the ground-truth geometry
+    span = max(x1 - x0, y1 - y0)
+    assert v[:, 0].min() > x0 - 0.1 * span and v[:, 0].max() < x1 + 0.1 * span  # over the box
+    assert np.abs(v - it["virt"]).max() > 1e-3  # not the stored official grid
+    np.testing.assert_array_equal(collate([it], None, np.random.default_rng(0))["virt"][0].numpy(), it["virt"])
+    with pytest.raises(InputError, match="virtual"):
+        Trainer(_cfg(tiny_cache, tmp_path / "bad", virtual_points="image"))
+    train(_cfg(tiny_cache, tmp_path / "m", steps=1, virtual_points="matches", essential_warmup=0))
+    train(_cfg(tiny_cache, tmp_path / "o", steps=1, essential_warmup=0))
+    assert _rows(tmp_path / "m" / "log.csv")[0]["ess"] != _rows(tmp_path / "o" / "log.csv")[0]["ess"]

@@ -60,6 +60,10 @@ VAL_INLIER_TH = 3e-5  # official AUC-path inlier mask on y_hat (config.thr)
 # does; 1 px, the default threshold).
 VAL_SELECT = ("e_hat", "kept_poselib")
 LR_SCHEDULES = ("constant", "cosine")
+# Where the essential loss's 20 x 20 virtual correspondences lie: the official grid over
+# [-1, 1)^2 in normalised units, or the same grid over the box of the pair's matches
+# (``vsmatch.data.cache.matches_extent``: +-0.09 on dino's narrow lens, +-0.56 x 0.36 on Strecha).
+VIRTUAL_POINTS = ("official", "matches")
 LOG_FIELDS = ["step", "epoch", "wall_s", "ms_step", "lr", "n_points", "total", "cls",
               "cls0", "cls1", "cls2", "cls3", "cls4", "ess", "ess_on", "skipped"]
 
@@ -97,6 +101,7 @@ class TrainConfig:
     lr_schedule: str = "constant"  # LR_SCHEDULES: constant (official) or cosine decay to 0 at `steps`
     essential_weight: float = 0.5  # weight of the essential term (official 0.5)
     label_px: float | None = None  # None: the official label d < 1e-4; else d < (label_px / f)^2
+    virtual_points: str = "official"  # VIRTUAL_POINTS: the essential loss's grid, official +-1 or over the matches
 
     def resolved_lr(self, world: int) -> float:
         return self.lr if self.lr is not None else 1e-3 * self.batch * world / 32
@@ -185,11 +190,14 @@ class DataStream:
 
 
 def collate(items: Sequence[dict], num_points: int | None, rng: np.random.Generator,
-            side_inputs: Sequence[str] = (), label_px: float | None = None) -> dict[str, Tensor]:
+            side_inputs: Sequence[str] = (), label_px: float | None = None,
+            virtual: str = "official") -> dict[str, Tensor]:
     """Stack pairs into a batch: x (B,1,N,4+k), y (B,N), virt (B,400,4), img0/img1 (B,3,120,160);
     the k columns after the coordinates are ``side_inputs`` (:func:`vsmatch.side.side_array`).
     With ``label_px``, also th (B,): each pair's label threshold on y
-    (:func:`vsmatch.model.loss.label_threshold`, from its K0, K1).
+    (:func:`vsmatch.model.loss.label_threshold`, from its K0, K1). ``virtual`` (VIRTUAL_POINTS):
+    "official" takes each pair's stored virt; "matches" puts the grid over the box of all its
+    correspondences (before subsampling) and corrects it onto its E.
 
     N = the batch's minimum N (official collate_fn), capped at ``num_points``; a pair with more
     points is subsampled without replacement (a batch of one at its own N is left untouched,
@@ -211,7 +219,7 @@ def collate(items: Sequence[dict], num_points: int | None, rng: np.random.Genera
     batch = {
         "x": torch.from_numpy(np.stack(xs).astype(np.float32)).unsqueeze(1),
         "y": torch.from_numpy(np.stack(ys).astype(np.float32)),
-        "virt": torch.from_numpy(np.stack([it["virt"] for it in items]).astype(np.float32)),
+        "virt": torch.from_numpy(np.stack([_virtual(it, virtual) for it in items]).astype(np.float32)),
         "img0": torch.from_numpy(np.stack([it["img0"] for it in items]).astype(np.float32)),
         "img1": torch.from_numpy(np.stack([it["img1"] for it in items]).astype(np.float32)),
     }
@@ -225,6 +233,16 @@ def collate(items: Sequence[dict], num_points: int | None, rng: np.random.Genera
 
 
 # ----------------------------------------------------------------------------- validation
+
+
+def _virtual(item: dict, virtual: str) -> np.ndarray:
+    if virtual == "official":
+        return item["virt"]
+    if virtual == "matches":
+        from vsmatch.data.cache import matches_extent, virtual_points
+
+        return virtual_points(item["E"], matches_extent(item["xs"]))
+    raise InputError(f"unknown virtual points {virtual!r} (choose from {', '.join(VIRTUAL_POINTS)})")
 
 
 def _even_subset(n: int, k: int) -> list[int]:
@@ -515,6 +533,9 @@ class Trainer:
         self.side_inputs = self.net.config.side_inputs
         self.lr = cfg.resolved_lr(self.world)
         scheduled_lr(self.lr, 0, cfg.steps, cfg.lr_schedule)  # an unknown schedule fails here, not mid-run
+        if cfg.virtual_points not in VIRTUAL_POINTS:
+            raise InputError(f"unknown virtual points {cfg.virtual_points!r} "
+                             f"(choose from {', '.join(VIRTUAL_POINTS)})")
         self.opt = torch.optim.Adam(self.net.parameters(), lr=self.lr, weight_decay=0.0)
         self.warmup = cfg.resolved_warmup()
         self.loss_fn = MatchLoss(LossConfig(essential_warmup=self.warmup,
@@ -610,7 +631,7 @@ class Trainer:
         idx = self.stream.batch_indices(self.step, cfg.batch, self.rank, self.world)
         items = [self.stream.data[i] for i in idx]
         b = collate(items, cfg.num_points, np.random.default_rng([cfg.seed, self.step, self.rank]),
-                    self.side_inputs, cfg.label_px)
+                    self.side_inputs, cfg.label_px, cfg.virtual_points)
         b = {k: v.to(self.device) for k, v in b.items()}
         res = self.model(b["x"], b["img0"], b["img1"])
         loss, terms = self.loss_fn(res, b["y"], b["virt"], self.step, b.get("th"))

@@ -52,6 +52,7 @@ __all__ = [
     "essential_from_Rt",
     "epipolar_distance_np",
     "virtual_points",
+    "matches_extent",
     "make_record",
 ]
 
@@ -108,18 +109,35 @@ def epipolar_distance_np(xs: np.ndarray, E: np.ndarray) -> np.ndarray:
     )
 
 
-def virtual_points(E: np.ndarray) -> np.ndarray:
+def virtual_points(E: np.ndarray, extent: tuple[float, float, float, float] | None = None) -> np.ndarray:
     """The 400 virtual correspondences of the essential loss (reference §4.2, §10.9).
 
     A 20x20 grid ``meshgrid(arange(-1, 1, 0.1), arange(-1, 1, 0.1))`` flattened with x varying
     fastest, float32, moved onto the ground-truth geometry with ``cv2.correctMatches(E, g, g)``.
+    ``extent`` (x0, y0, x1, y1) in normalised units puts the same 20x20 grid over that box
+    instead (``x0 + (x1 - x0) * k / 20``; (-1, -1, 1, 1) is the official grid up to rounding).
     Returns (400, 4) float32 [x1, y1, x2, y2].
     """
-    step = 0.1
-    xx, yy = np.meshgrid(np.arange(-1, 1, step), np.arange(-1, 1, step))
+    if extent is None:
+        step = 0.1
+        xx, yy = np.meshgrid(np.arange(-1, 1, step), np.arange(-1, 1, step))
+    else:
+        x0, y0, x1, y1 = (float(v) for v in extent)
+        k = np.arange(20) / 20.0
+        xx, yy = np.meshgrid(x0 + (x1 - x0) * k, y0 + (y1 - y0) * k)
     grid = np.stack([xx.ravel(), yy.ravel()], axis=1).astype(np.float32)[None]  # (1,400,2)
     p1, p2 = cv2.correctMatches(np.asarray(E, np.float64).reshape(3, 3), grid, grid)
     return np.concatenate([p1[0], p2[0]], axis=1).astype(np.float32)
+
+
+def matches_extent(xs: np.ndarray) -> tuple[float, float, float, float]:
+    """The box (x0, y0, x1, y1) around both views' correspondences xs (N,4), normalised units:
+    where a pair's matches, hence its image, lie (a narrow lens makes it small: about +-0.09 on
+    Middlebury dino, against the official grid's +-1)."""
+    pts = np.asarray(xs, np.float64).reshape(-1, 4)
+    both = np.concatenate([pts[:, :2], pts[:, 2:]], axis=0)
+    lo, hi = both.min(axis=0), both.max(axis=0)
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
 
 
 def make_record(
