@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from vsmatch.data.cache import PairCache
+from vsmatch.errors import DegenerateGeometryError
 from vsmatch.geometry import pose_error_deg, pose_from_essential, weighted_eight_point
 from vsmatch.model import load
 from vsmatch.model.loss import label_threshold
@@ -28,13 +29,22 @@ from vsmatch.train import collate
 VAL = ("cache/strecha_val.h5", "cache/kitti_val.h5", "cache/middlebury_dino_val.h5")
 
 
+def _pose_error(E: np.ndarray, x: np.ndarray, vote: np.ndarray, it: dict) -> float:
+    """Pose error (degrees) of E with the ``vote`` rows of x deciding cheirality; inf when
+    no candidate puts a point in front of both cameras."""
+    try:
+        R, t, _ = pose_from_essential(E, x[:, :2], x[:, 2:], mask=vote)
+    except DegenerateGeometryError:
+        return float("inf")
+    return pose_error_deg(R, t, it["R"], it["t"])
+
+
 def _solve(x: np.ndarray, w: np.ndarray, vote: np.ndarray, it: dict) -> float:
     """Pose error (degrees) of the eight-point on rows x (n,4) with weights w (n,)."""
     lg = torch.stack([torch.full((len(w),), 40.0, dtype=torch.float64),  # sigmoid = 1
                       torch.log(torch.from_numpy(w) + 1e-300)])[None]
     E = weighted_eight_point(torch.from_numpy(x)[None], lg).reshape(3, 3).numpy()
-    R, t, _ = pose_from_essential(E, x[:, :2], x[:, 2:], mask=vote)
-    return pose_error_deg(R, t, it["R"], it["t"])
+    return _pose_error(E, x, vote, it)
 
 
 def diagnose(net, cache: PairCache, px: float) -> dict[str, float]:
@@ -54,10 +64,9 @@ def diagnose(net, cache: PairCache, px: float) -> dict[str, float]:
             yh = out["y_hat"][0].double().numpy()
             vote = yh < th if (yh < th).sum() >= 5 else np.argsort(yh) < max(5, len(yh) // 10)
             E = out["e_hat"][0].double().numpy().reshape(3, 3)
-            R, t, _ = pose_from_essential(E, x[:, :2], x[:, 2:], mask=vote)
             all_good = it["ys"] < th
             rows.append([
-                pose_error_deg(R, t, it["R"], it["t"]),
+                _pose_error(E, x, vote, it),
                 float(w[good].sum()),
                 _solve(x[idx][good], w[good], good[good], it) if good.sum() >= 8 else np.inf,
                 _solve(x[idx][good], np.ones(good.sum()), good[good], it) if good.sum() >= 8 else np.inf,
