@@ -331,3 +331,36 @@ def test_paired_auc_difference_cancels_what_both_share_and_brackets_the_gain():
         paired_auc_difference({"s": [1.0]}, {"s": [1.0, 2.0]})
     with pytest.raises(ValueError, match="sources"):
         paired_auc_difference({"s": [1.0]}, {"t": [1.0]})
+
+
+def test_summarize_paired_compares_two_methods_on_the_same_pairs(tmp_path):
+    """training/summarize.py --paired A,B: B - A on the pairs both reports have, with its
+    interval; a method against itself differs by exactly zero."""
+    import importlib.util
+    import json
+
+    spec = importlib.util.spec_from_file_location(
+        "summarize", Path(__file__).resolve().parent.parent / "training" / "summarize.py")
+    summ = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(summ)
+    rng = np.random.default_rng(1)
+    for d, scale in (("a", 1.0), ("b", 0.5)):
+        (tmp_path / d).mkdir()
+        for src in summ.HELD_OUT:
+            errs = rng.uniform(0, 8, 12) if d == "a" else [e * scale for e in json.loads(
+                (tmp_path / "a" / f"{src}.errs").read_text())]
+            if d == "a":
+                (tmp_path / "a" / f"{src}.errs").write_text(json.dumps(list(errs)))
+            pairs = [{"name0": f"{i}a", "name1": f"{i}b", "failure": None,
+                      "methods": {"m": {"err_R": float(e), "err_t": 0.0, "failure": None}}}
+                     for i, e in enumerate(errs)]
+            summary = {"auc5": pose_auc(errs)[0], "auc10": 0.0, "auc20": 0.0, "time_per_pair": 0.1}
+            (tmp_path / d / f"{src}.json").write_text(json.dumps(
+                {"version": 1, "num_pairs": len(pairs), "methods": {"m": summary}, "pairs": pairs}))
+    assert summ.main([str(tmp_path / "a"), str(tmp_path / "b"), "--paired", "m (a),m (b)"]) == 0
+    got = json.loads((tmp_path / "b" / "summary.json").read_text())["paired"]["held-out mean"]
+    assert got["diff"] > 0 and got["lo"] > 0 and got["wins"] == 36 and got["losses"] == 0
+    same = summ.paired({"m": {"s": {("x", "y"): 1.0}}}, "m", "m", ("s",))
+    assert same["diff"] == 0.0 and same["wins"] == same["losses"] == 0
+    with pytest.raises(SystemExit, match="no method"):
+        summ.paired({"m": {}}, "m", "n", ("s",))

@@ -1,6 +1,6 @@
 """One table from several ``vsmatch eval --json`` runs over the same sources.
 
-    python training/summarize.py DIR [DIR ...] [--markdown]
+    python training/summarize.py DIR [DIR ...] [--markdown] [--paired A,B]
 
 Each DIR holds one report per source (NAME.json, as ``training/eval_heldout.sh`` writes).
 Methods are taken from every DIR (a classic run and a network run on the same matches merge
@@ -8,6 +8,11 @@ into one table); a method's row per source: AUC@5 / AUC@10 / AUC@20 in %, then t
 over the held-out sources (strecha, kitti, middlebury_dino; strecha_full is shown beside it,
 not in the mean: it is the same scene as strecha entry-P10) and the median s/pair of the
 method after matching, averaged over the sources.
+
+``--paired A,B`` adds how sure "B beats A" is, on the same pairs: the difference of the mean
+AUC@5 over the held-out sources (and on strecha_full alone) with its 95 % paired bootstrap
+interval (``vsmatch.evaluate.paired_auc_difference``) and the pairs B wins / loses. A and B are
+method names as the table prints them (with the folder in brackets when a method is in several).
 """
 from __future__ import annotations
 
@@ -15,16 +20,17 @@ import json
 import sys
 from pathlib import Path
 
-from vsmatch.evaluate import load_report
+from vsmatch.evaluate import load_report, paired_auc_difference, pose_errors
 
 HELD_OUT = ("strecha", "kitti", "middlebury_dino")
 EXTRA = ("strecha_full",)
 
 
-def collect(dirs: list[Path]) -> tuple[dict[str, dict[str, dict]], dict[str, int]]:
+def collect(dirs: list[Path], errors: dict | None = None) -> tuple[dict[str, dict[str, dict]], dict[str, int]]:
     """{method: {source: summary}} and {source: pairs} from the reports in ``dirs``; a method
     found for one source in several folders (the same method, other weights) gets the folder
-    name appended."""
+    name appended. ``errors``, when given, is filled with {method: {source: {(name0, name1):
+    pose error}}} (max of the rotation and translation errors, failures inf)."""
     table: dict[str, dict[str, dict]] = {}
     pairs: dict[str, int] = {}
     seen: dict[tuple[str, str], set[Path]] = {}
@@ -44,13 +50,36 @@ def collect(dirs: list[Path]) -> tuple[dict[str, dict[str, dict]], dict[str, int
             for m, s in rep["methods"].items():
                 name = f"{m} ({d.name})" if m in repeated else m
                 table.setdefault(name, {})[src] = s
+                if errors is not None:
+                    errors.setdefault(name, {})[src] = {
+                        (p["name0"], p["name1"]): float(pose_errors([p["methods"][m]["err_R"]],
+                                                                    [p["methods"][m]["err_t"]])[0])
+                        for p in rep["pairs"] if m in p.get("methods", {})}
     return table, pairs
+
+
+def paired(errors: dict, a: str, b: str, sources: tuple[str, ...]) -> dict[str, float]:
+    """B against A on the pairs both have, per source in ``sources`` (see the module docstring)."""
+    for m in (a, b):
+        if m not in errors:
+            raise SystemExit(f"--paired: no method {m!r} in the reports (have: {', '.join(sorted(errors))})")
+    ea, eb = {}, {}
+    for src in sources:
+        common = sorted(set(errors[a].get(src, {})) & set(errors[b].get(src, {})))
+        if not common:
+            raise SystemExit(f"--paired: {a!r} and {b!r} share no pair of {src}")
+        ea[src] = [errors[a][src][k] for k in common]
+        eb[src] = [errors[b][src][k] for k in common]
+    return paired_auc_difference(ea, eb)
 
 
 def main(argv: list[str]) -> int:
     markdown = "--markdown" in argv
-    dirs = [Path(a) for a in argv if not a.startswith("--")]
-    table, pairs = collect(dirs)
+    pair_arg = next((argv[i + 1] for i, a in enumerate(argv) if a == "--paired" and i + 1 < len(argv)), None)
+    dirs = [Path(a) for i, a in enumerate(argv)
+            if not a.startswith("--") and not (i and argv[i - 1] == "--paired")]
+    errors: dict = {}
+    table, pairs = collect(dirs, errors)
     srcs = [s for s in HELD_OUT + EXTRA if s in pairs]
     head = ["method"] + [f"{s} ({pairs[s]})" for s in srcs] + ["mean AUC@5 (held out)", "s/pair"]
     rows, summary = [], {}
@@ -73,6 +102,15 @@ def main(argv: list[str]) -> int:
         w = [max(len(str(x)) for x in col) for col in zip(head, *rows)]
         for r in [head] + rows:
             print("  ".join(str(x).ljust(n) for x, n in zip(r, w)))
+    if pair_arg:
+        a, _, b = pair_arg.partition(",")
+        for label, srcs in (("held-out mean", HELD_OUT), ("strecha_full", EXTRA)):
+            if all(s in pairs for s in srcs):
+                d = paired(errors, a.strip(), b.strip(), srcs)
+                print(f"{b.strip()} - {a.strip()}, AUC@5 {label}: {100 * d['diff']:+.1f} "
+                      f"[{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}] (95 % paired bootstrap), "
+                      f"pairs won / lost {d['wins']} / {d['losses']}")
+                summary.setdefault("paired", {})[label] = {"a": a, "b": b, **d}
     if dirs:
         (dirs[-1] / "summary.json").write_text(json.dumps(summary, indent=1))
     return 0
