@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from vsmatch.errors import IntrinsicsError
 from vsmatch.model.loss import (
     LossConfig,
     MatchLoss,
@@ -115,7 +116,7 @@ def test_label_threshold_in_pixels_is_the_official_term_at_that_threshold():
     K0 = [[1000.0, 0, 320], [0, 1000.0, 240], [0, 0, 1]]
     K1 = [[3000.0, 0, 320], [0, 3000.0, 240], [0, 0, 1]]
     assert label_threshold(K0, K1, 2.0) == pytest.approx((2.0 / 2000.0) ** 2, rel=1e-12)
-    with pytest.raises(ValueError, match="focal"):
+    with pytest.raises(IntrinsicsError, match="focal"):
         label_threshold(np.zeros((3, 3)), np.zeros((3, 3)), 2.0)
     # A per-sample threshold th equals the official term on d scaled by 1e-4 / th, row by row:
     # the labels, the class balance and the temperature all follow the threshold.

@@ -235,14 +235,18 @@ def collate(items: Sequence[dict], num_points: int | None, rng: np.random.Genera
 # ----------------------------------------------------------------------------- validation
 
 
+def _check_virtual(virtual: str) -> None:
+    if virtual not in VIRTUAL_POINTS:
+        raise InputError(f"unknown virtual points {virtual!r} (choose from {', '.join(VIRTUAL_POINTS)})")
+
+
 def _virtual(item: dict, virtual: str) -> np.ndarray:
+    _check_virtual(virtual)
     if virtual == "official":
         return item["virt"]
-    if virtual == "matches":
-        from vsmatch.data.cache import matches_extent, virtual_points
+    from vsmatch.data.cache import matches_extent, virtual_points
 
-        return virtual_points(item["E"], matches_extent(item["xs"]))
-    raise InputError(f"unknown virtual points {virtual!r} (choose from {', '.join(VIRTUAL_POINTS)})")
+    return virtual_points(item["E"], matches_extent(item["xs"]))
 
 
 def _even_subset(n: int, k: int) -> list[int]:
@@ -533,9 +537,7 @@ class Trainer:
         self.side_inputs = self.net.config.side_inputs
         self.lr = cfg.resolved_lr(self.world)
         scheduled_lr(self.lr, 0, cfg.steps, cfg.lr_schedule)  # an unknown schedule fails here, not mid-run
-        if cfg.virtual_points not in VIRTUAL_POINTS:
-            raise InputError(f"unknown virtual points {cfg.virtual_points!r} "
-                             f"(choose from {', '.join(VIRTUAL_POINTS)})")
+        _check_virtual(cfg.virtual_points)  # fails here, not at the first step
         self.opt = torch.optim.Adam(self.net.parameters(), lr=self.lr, weight_decay=0.0)
         self.warmup = cfg.resolved_warmup()
         self.loss_fn = MatchLoss(LossConfig(essential_warmup=self.warmup,

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -77,11 +78,13 @@ def stage_labels(out: dict, y: Tensor) -> list[Tensor]:
 def label_threshold(K0, K1, pixels: float) -> float:
     """The squared normalised distance that is ``pixels`` px at the pair's mean focal length.
 
-    K0, K1: (3,3) intrinsics (f = mean of fx, fy of both); the label is ``d < (pixels / f)**2``.
+    K0, K1: (3,3) intrinsics; f is ``robust.mean_focal``'s (the factor that turns the robust
+    stage's pixel threshold into normalised units); the label is ``d < (pixels / f)**2``.
+    Raises IntrinsicsError for an invalid K (e.g. a non-positive focal length).
     """
-    f = 0.25 * (float(K0[0][0]) + float(K0[1][1]) + float(K1[0][0]) + float(K1[1][1]))
-    if not f > 0:
-        raise ValueError(f"a label threshold in pixels needs a positive focal length, got {f}")
+    from vsmatch.camera import Camera
+
+    f = 0.5 * (Camera(np.asarray(K0, np.float64)).mean_focal + Camera(np.asarray(K1, np.float64)).mean_focal)
     return (float(pixels) / f) ** 2
 
 
