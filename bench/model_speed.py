@@ -92,8 +92,10 @@ def _replay(name: str, shapes: list) -> object:
 def gemm_floor_ms(forward, repeats: int) -> dict:
     """The float32 GEMM floor of ``forward()`` (see the module docstring): ms per forward.
 
-    Returns {"floor_ms", "gemm_ms", "conv_ms", "gemm_gflop", "ops"}; gemm_ms is the sum of
-    the replayed products' median wall times, conv_ms the convolutions' profiled time.
+    Returns {"floor_ms", "gemm_ms", "conv_ms", "gemm_gflop", "ops", "gemm_gflops_per_s",
+    "peak_gflops_per_s", "floor_at_peak_ms"}; gemm_ms is the sum of the replayed products'
+    median wall times, conv_ms the convolutions' profiled time, peak the rate of one 2048^3
+    product and floor_at_peak_ms the products' FLOPs at that rate plus conv_ms.
     """
     from torch.profiler import ProfilerActivity, profile
 

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -83,9 +82,9 @@ def label_threshold(K0, K1, pixels: float) -> float:
     Raises IntrinsicsError for an invalid K (e.g. a non-positive focal length).
     """
     from vsmatch.camera import Camera
+    from vsmatch.robust import mean_focal
 
-    f = 0.5 * (Camera(np.asarray(K0, np.float64)).mean_focal + Camera(np.asarray(K1, np.float64)).mean_focal)
-    return (float(pixels) / f) ** 2
+    return (float(pixels) / mean_focal(Camera(K0), Camera(K1))) ** 2
 
 
 def classification_term(logit: Tensor, d: Tensor, th: float | Tensor = 1e-4) -> Tensor:
