@@ -8,6 +8,9 @@ Recipe (official unless stated, reference §1.3, §4, §5.5):
 * Loss: :class:`vsmatch.model.loss.MatchLoss` (classification 1.0 + essential 0.5); the essential
   term switches on after ``essential_warmup`` **real** optimiser steps (the official counter is
   buggy, see the loss module); default warm-up: 20 % of the planned steps.
+* Optional (``augment``; none by default, as the official trainer): exact mirror / 180° flips
+  of each training pair (:mod:`vsmatch.data.augment`), drawn from ``default_rng([seed, step,
+  rank, 1])`` so that the batches and subsets stay those of the run without them.
 * Batches: each pair subsampled without replacement to the batch's minimum N (official
   ``collate_fn``), or to ``num_points`` when that is smaller (cheap steps on a CPU).
 * Validation every ``val_every`` steps on held-out caches with the network's own E (pose by
@@ -47,6 +50,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
+from vsmatch.data.augment import augment_pair, check_augmentations, flip_signs
 from vsmatch.data.cache import ConcatCache, PairCache
 from vsmatch.errors import InputError, VsmatchError
 from vsmatch.model.loss import LossConfig, MatchLoss, label_threshold
@@ -102,6 +106,7 @@ class TrainConfig:
     essential_weight: float = 0.5  # weight of the essential term (official 0.5)
     label_px: float | None = None  # None: the official label d < 1e-4; else d < (label_px / f)^2
     virtual_points: str = "official"  # VIRTUAL_POINTS: the essential loss's grid, official +-1 or over the matches
+    augment: list[str] = field(default_factory=list)  # vsmatch.data.augment names (default none: official)
 
     def resolved_lr(self, world: int) -> float:
         return self.lr if self.lr is not None else 1e-3 * self.batch * world / 32
@@ -538,6 +543,7 @@ class Trainer:
         self.lr = cfg.resolved_lr(self.world)
         scheduled_lr(self.lr, 0, cfg.steps, cfg.lr_schedule)  # an unknown schedule fails here, not mid-run
         _check_virtual(cfg.virtual_points)  # fails here, not at the first step
+        self.augment = check_augmentations(cfg.augment)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=self.lr, weight_decay=0.0)
         self.warmup = cfg.resolved_warmup()
         self.loss_fn = MatchLoss(LossConfig(essential_warmup=self.warmup,
@@ -632,6 +638,11 @@ class Trainer:
         cfg = self.cfg
         idx = self.stream.batch_indices(self.step, cfg.batch, self.rank, self.world)
         items = [self.stream.data[i] for i in idx]
+        if self.augment:
+            # Its own stream ([..., 1]): the batches and subsets stay those of the same run
+            # without augmentation, so the two compare pair for pair.
+            flips = np.random.default_rng([cfg.seed, self.step, self.rank, 1])
+            items = [augment_pair(it, flip_signs(self.augment, flips)) for it in items]
         b = collate(items, cfg.num_points, np.random.default_rng([cfg.seed, self.step, self.rank]),
                     self.side_inputs, cfg.label_px, cfg.virtual_points)
         b = {k: v.to(self.device) for k, v in b.items()}
