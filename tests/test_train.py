@@ -288,6 +288,10 @@ def test_e_diagnosis_reports_where_the_eight_point_weight_goes(tiny_cache, tmp_p
     assert r["pairs"] == 2 and 0.0 <= r["weight_within_px"] <= 1.0
     assert r["all_labelled_err"] < 1.0  # exact labels: the plain eight-point is right
     assert r["e_hat_err"] >= 0 and r["equal_weights_on_good_err"] >= 0
+    k = diag.diagnose_kept(VSFormer().eval(), PairCache.open(exact), px=2.0)
+    assert k["pairs"] == 2 and k["kept"] == 25  # N // 4 of 100
+    assert k["correct_in_kept"] <= k["kept"] and 0.0 <= k["recall"] <= 1.0
+    assert k["auc5_all_correct"] > 80.0  # PoseLib on the 60 exact matches
 
 
 def test_virtual_points_over_the_matches_box(tiny_cache, tmp_path):

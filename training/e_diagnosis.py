@@ -1,7 +1,8 @@
 """Where the network's eight-point weight goes, and what the eight-point makes of it (issue 10:
-why ``vsformer``, the network's own E, fails on some sources).
+why ``vsformer``, the network's own E, fails on some sources); with ``--kept``, what the
+default method's robust stage is given instead.
 
-    python training/e_diagnosis.py WEIGHTS [CACHE.h5 ...] [--px 2]
+    python training/e_diagnosis.py WEIGHTS [CACHE.h5 ...] [--px 2] [--kept]
 
 For every pair of each cache (default: the held-out validation caches), at its full N: the
 median over pairs of the pose error of the network's E (``e_hat``), the share of the
@@ -9,6 +10,12 @@ eight-point weight on matches within ``--px`` pixels of the true geometry (symme
 distance at the pair's mean focal length), and the eight-point re-solved on the network's final
 matches within ``--px`` with the network's weights and with equal weights; and, for scale, on
 every labelled match within ``--px`` (no network). The last line is one JSON object.
+
+``--kept`` reports instead, per cache, the matches the network keeps (the ``vsformer+poselib``
+input): median size, correct ones in it (within ``--px``) and their share of all correct ones
+(recall), and AUC@5 (%) of PoseLib at 1 px (the default robust stage) on the kept matches, on
+the correct kept ones only (a perfect filter of the kept set) and on every correct match (no
+network: the ceiling of this estimator on these matches).
 """
 from __future__ import annotations
 
@@ -20,11 +27,13 @@ import numpy as np
 import torch
 
 from vsmatch.data.cache import PairCache
-from vsmatch.errors import DegenerateGeometryError
+from vsmatch.errors import DegenerateGeometryError, VsmatchError
+from vsmatch.evaluate import pose_auc
 from vsmatch.geometry import pose_error_deg, pose_from_essential, weighted_eight_point
 from vsmatch.model import load
 from vsmatch.model.loss import label_threshold
-from vsmatch.train import collate
+from vsmatch.runtime.torch_backend import scores_from_output
+from vsmatch.train import _pose_from_kept, collate
 
 VAL = ("cache/strecha_val.h5", "cache/kitti_val.h5", "cache/middlebury_dino_val.h5")
 
@@ -78,15 +87,55 @@ def diagnose(net, cache: PairCache, px: float) -> dict[str, float]:
             "all_labelled_err": med[4]}
 
 
+def _poselib_error(it: dict, rows: np.ndarray) -> float:
+    """Pose error (degrees) of PoseLib at 1 px on the given rows of the item; inf on failure."""
+    if len(rows) < 5:
+        return float("inf")
+    try:
+        R, t = _pose_from_kept(it, rows)
+    except (DegenerateGeometryError, VsmatchError, np.linalg.LinAlgError):
+        return float("inf")
+    e = pose_error_deg(R, t, it["R"], it["t"])
+    return e if np.isfinite(e) else float("inf")
+
+
+def diagnose_kept(net, cache: PairCache, px: float) -> dict[str, float]:
+    """The kept set of every pair against the truth (see the module docstring, ``--kept``)."""
+    sizes, errs = [], {"kept": [], "kept_correct": [], "all_correct": []}
+    with torch.inference_mode():
+        for i in range(len(cache)):
+            it = cache[i]
+            b = collate([it], None, np.random.default_rng(0), net.config.side_inputs)
+            _, kept = scores_from_output(net(b["x"], b["img0"], b["img1"]), len(it["xs"]))
+            correct = np.flatnonzero(it["ys"] < label_threshold(it["K0"], it["K1"], px))
+            kept_correct = np.intersect1d(kept, correct)
+            sizes.append([len(kept), len(kept_correct), len(kept_correct) / max(len(correct), 1)])
+            for name, rows in (("kept", kept), ("kept_correct", kept_correct), ("all_correct", correct)):
+                errs[name].append(_poselib_error(it, rows))
+    med = np.median(np.array(sizes), axis=0)
+    return {"pairs": len(sizes), "kept": float(med[0]), "correct_in_kept": float(med[1]),
+            "recall": float(med[2]), **{f"auc5_{k}": 100.0 * pose_auc(v, [5])[0] for k, v in errs.items()}}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("weights")
     ap.add_argument("caches", nargs="*", default=list(VAL))
     ap.add_argument("--px", type=float, default=2.0)
+    ap.add_argument("--kept", action="store_true", help="diagnose the kept set (PoseLib's input) instead")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     net = load(args.weights).eval()
     res = {}
+    if args.kept:
+        for path in args.caches:
+            r = res[path] = diagnose_kept(net, PairCache.open(path), args.px)
+            print(f"{path}: {r['pairs']} pairs, median {r['kept']:.0f} kept, {r['correct_in_kept']:.0f} of them "
+                  f"within {args.px:g} px ({100 * r['recall']:.0f} % of the correct ones); PoseLib AUC@5 on the "
+                  f"kept {r['auc5_kept']:.1f}, on the correct kept {r['auc5_kept_correct']:.1f}, on every "
+                  f"correct match {r['auc5_all_correct']:.1f}")
+        print(json.dumps({"kept_diagnosis": res, "weights": args.weights, "px": args.px}))
+        return 0
     for path in args.caches:
         r = diagnose(net, PairCache.open(path), args.px)
         res[path] = r

@@ -409,6 +409,9 @@ def dataset_build_shared(data_root: Path, out_dir: Path, cache_dir: Path | None,
               show_default=True,
               help="The essential loss's 20x20 grid: official (over [-1,1) in normalised units) or "
                    "matches (over the box of each pair's correspondences).")
+@click.option("--point-scale", type=click.Choice(["focal", "extent"]), default="focal", show_default=True,
+              help="The frame the network sees the coordinates in: focal (official: normalised with "
+                   "K) or extent (each pair scaled to span [-1, 1], whatever the lens).")
 @click.option("--augment", default="", show_default=True,
               help="Comma-separated exact flips of each training pair, each drawn with probability "
                    "1/2: mirror (both views left-right), rot180 (each view turned 180 degrees); "
@@ -440,7 +443,8 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
               max_minutes: float | None, threads: int | None, variant: str,
               image_root: str | None, side_inputs: str, init_weights: str | None,
               select: str, resume_from: Path | None, lr_warmup: int, essential_weight: float,
-              lr_schedule: str, label_px: float | None, virtual_points: str, augment: str) -> None:
+              lr_schedule: str, label_px: float | None, virtual_points: str, augment: str,
+              point_scale: str) -> None:
     """Train VSFormer (single process, or under torchrun for DDP)."""
     from rich.console import Console
 
@@ -455,7 +459,7 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
         side_inputs=[n.strip() for n in side_inputs.split(",") if n.strip()], init=init_weights,
         select=select, lr_warmup=lr_warmup, essential_weight=essential_weight,
         lr_schedule=lr_schedule, label_px=label_px, virtual_points=virtual_points,
-        augment=[n.strip() for n in augment.split(",") if n.strip()],
+        augment=[n.strip() for n in augment.split(",") if n.strip()], point_scale=point_scale,
     )
     summary = train(cfg, resume=resume, console=Console(stderr=True),
                     resume_from=None if resume_from is None else str(resume_from))

@@ -33,6 +33,7 @@ step), ``val.csv``.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -107,6 +108,7 @@ class TrainConfig:
     label_px: float | None = None  # None: the official label d < 1e-4; else d < (label_px / f)^2
     virtual_points: str = "official"  # VIRTUAL_POINTS: the essential loss's grid, official +-1 or over the matches
     augment: list[str] = field(default_factory=list)  # vsmatch.data.augment names (default none: official)
+    point_scale: str = "focal"  # VSFormerConfig.point_scale of a new network: focal (official) or extent
 
     def resolved_lr(self, world: int) -> float:
         return self.lr if self.lr is not None else 1e-3 * self.batch * world / 32
@@ -480,18 +482,19 @@ def _setup_device(cfg: TrainConfig, local: int, distributed: bool) -> str:
 
 
 def _build_network(cfg: TrainConfig, device: str) -> torch.nn.Module:
-    """VSFormer of the run's variant and side inputs: seeded random init (identical on every
+    """VSFormer of the run's variant, side inputs and point scale: seeded random init (identical on every
     rank), or ``cfg.init``'s weights (side-input columns they lack start at zero)."""
     from vsmatch.model import VSFormer, VSFormerConfig, load, with_side_inputs
 
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
-    vcfg = VSFormerConfig(variant=cfg.variant, side_inputs=tuple(cfg.side_inputs))
+    vcfg = VSFormerConfig(variant=cfg.variant, side_inputs=tuple(cfg.side_inputs), point_scale=cfg.point_scale)
     net = VSFormer(vcfg).to(device)
     if cfg.init:
         start = with_side_inputs(load(cfg.init), vcfg.side_inputs)
-        if start.config != vcfg:
+        # Another point_scale has the same parameters: fine-tuning moves them to the new frame.
+        if dataclasses.replace(start.config, point_scale=vcfg.point_scale) != vcfg:
             raise InputError(f"--init {cfg.init}: its config {start.config} does not match the run's {vcfg}")
         net.load_state_dict(start.state_dict())
     return net.train()

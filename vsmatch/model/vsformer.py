@@ -37,13 +37,28 @@ from .fusion import VSFusion, VSFusionLight
 from ..side import check_side_inputs
 from .visual import VCExtractor
 
-__all__ = ["VSFormerConfig", "VSFormer", "load", "with_side_inputs", "DEFAULT_WEIGHTS", "MIN_POINTS",
+__all__ = ["VSFormerConfig", "VSFormer", "POINT_SCALES", "extent_scale", "unscale_essential", "load", "with_side_inputs", "DEFAULT_WEIGHTS", "MIN_POINTS",
            "INJECT_KEYS"]
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "vsformer_default.safetensors"
 MIN_POINTS = 16
 INJECT_KEYS = ("knn_it1", "idx_prune1", "knn_it2", "idx_prune2")
 VARIANTS = ("default", "light")
+POINT_SCALES = ("focal", "extent")
+
+
+def extent_scale(x: Tensor) -> Tensor:
+    """(B, N, 4) coordinates -> (B, 1, 1): 1 / the largest |coordinate| of each pair, the factor
+    that makes its correspondences span [-1, 1] (``point_scale="extent"``)."""
+    return 1.0 / x.abs().amax(dim=(1, 2), keepdim=True).clamp_min(1e-6)
+
+
+def unscale_essential(e: Tensor, s: Tensor) -> Tensor:
+    """e (B, 9) solved on coordinates multiplied by s (B, 1, 1) -> the matrix of the unscaled
+    coordinates, S e S with S = diag(s, s, 1) (x2s^T e x1s = x2^T S e S x1), unit norm (B, 9)."""
+    d = torch.cat([s[:, 0].expand(-1, 2), torch.ones_like(s[:, 0])], dim=1)  # (B, 3)
+    E = d[:, :, None] * e.reshape(-1, 3, 3) * d[:, None, :]
+    return (E / E.flatten(1).norm(dim=1)[:, None, None]).reshape(-1, 9)
 
 
 @dataclass(frozen=True)
@@ -61,6 +76,13 @@ class VSFormerConfig:
     side_inputs: extra per-correspondence inputs of the first embedding (``vsmatch.side``:
         "ratio", "mutual"); () is the official network (4 inputs), and what official
         checkpoints load as.
+    point_scale: the frame the network sees its coordinates in. "focal" (official, and what
+        official checkpoints load as): as given, normalised with K, so a long lens gives a
+        small spread (about +-0.09 on Middlebury dino, +-0.9 on KITTI). "extent": each pair's
+        coordinates multiplied by one factor s = 1 / max |coordinate| (both views) so that they
+        span [-1, 1] whatever the lens; the eight-point then solves in that frame and e_hat is
+        mapped back, E = S E_s S with S = diag(s, s, 1), unit norm: every output stays in the
+        caller's normalised coordinates.
     """
 
     variant: str = "default"
@@ -72,9 +94,12 @@ class VSFormerConfig:
     cnn_channels: int = 64
     visual_hidden: int = 96
     side_inputs: tuple[str, ...] = ()
+    point_scale: str = "focal"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "side_inputs", check_side_inputs(self.side_inputs))
+        if self.point_scale not in POINT_SCALES:
+            raise ValueError(f"unknown point_scale {self.point_scale!r} (expected one of {POINT_SCALES})")
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown VSFormer variant {self.variant!r} (expected one of {VARIANTS})")
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
@@ -206,6 +231,10 @@ class VSFormer(FastModule):
     ) -> dict[str, Any]:
         x_in, img1, img2 = self._check_inputs(x, img1, img2)
         x = x_in[..., :4]  # coordinates; the side columns feed the first embedding only
+        scale = extent_scale(x) if self.config.point_scale == "extent" else None
+        if scale is not None:  # the network's frame; outputs go back to the caller's
+            x_in = torch.cat([x * scale, x_in[..., 4:]], dim=-1)
+        xn = x_in[..., :4]  # coordinates as the network sees them (x itself for "focal")
         inj = dict(inject or {})
         unknown = set(inj) - set(INJECT_KEYS)
         if unknown:
@@ -219,9 +248,9 @@ class VSFormer(FastModule):
         emb_it1 = f
 
         # Iteration 1.
-        r1 = self.context1(f, x, knn=inj.get("knn_it1"), keep=inj.get("idx_prune1"))
+        r1 = self.context1(f, xn, knn=inj.get("knn_it1"), keep=inj.get("idx_prune1"))
         idx1 = r1["idx"]
-        x1 = gather_points(x, idx1)  # (B, N1, 4)
+        x1 = gather_points(xn, idx1)  # (B, N1, 4)
         # Official: both logits gathered at the kept points, relu(tanh(.)), detached.
         w0_ds = torch.gather(r1["w0"], 1, idx1)
         w1_ds = torch.gather(r1["w1"], 1, idx1)
@@ -243,6 +272,9 @@ class VSFormer(FastModule):
         w2 = r2["w2"]  # (B, 2, N2)
         # The eight-point solve and y_hat never run under autocast (full_precision).
         e_hat = full_precision(lambda a, b: weighted_eight_point(a, b, solver=self.eigen_solver), x2, w2)
+        if scale is not None:
+            e_hat = full_precision(unscale_essential, e_hat, scale)
+            x1, x2 = gather_points(x, idx1), gather_points(x, idx2_orig)
         with torch.no_grad():
             y_hat = full_precision(lambda a, e: symmetric_epipolar_distance(a[..., :2], a[..., 2:], e),
                                    x, e_hat.detach())
