@@ -129,3 +129,16 @@ def test_point_scale_round_trips_through_weights_and_training(tmp_path):
     train(TrainConfig(data=[str(cache)], out=str(out), steps=2, batch=2, save_every=100, threads=1,
                       essential_warmup=0, log_every=100, point_scale="extent", init="default"))
     assert load(out / "last.safetensors").config.point_scale == "extent"
+
+
+@pytest.mark.slow
+def test_extent_network_exports_to_onnx_and_matches_pytorch(tmp_path):
+    """The scaling and the mapping back are in the graph: the export's own check (onnxruntime
+    against PyTorch, decisions replayed) passes for extent weights (a full export, minutes)."""
+    from conftest import run_cli
+
+    torch.manual_seed(3)
+    w = save_weights(VSFormer(VSFormerConfig(point_scale="extent")).eval(), tmp_path / "e.safetensors")
+    p = run_cli("export-onnx", "--weights", w, "--out", tmp_path / "e.onnx", "--check-sizes", "600", timeout=1200)
+    assert p.returncode == 0, p.stderr
+    assert "check passed" in p.stdout + p.stderr
