@@ -360,6 +360,9 @@ def test_summarize_paired_compares_two_methods_on_the_same_pairs(tmp_path):
     assert summ.main([str(tmp_path / "a"), str(tmp_path / "b"), "--paired", "m (a),m (b)"]) == 0
     got = json.loads((tmp_path / "b" / "summary.json").read_text())["paired"]["held-out mean"]
     assert got["diff"] > 0 and got["lo"] > 0 and got["wins"] == 36 and got["losses"] == 0
+    per = json.loads((tmp_path / "b" / "summary.json").read_text())["paired"]
+    assert [per[src]["wins"] for src in summ.HELD_OUT] == [12, 12, 12]  # each source alone too
+    assert sum(per[src]["diff"] for src in summ.HELD_OUT) / 3 == pytest.approx(got["diff"])
     same = summ.paired({"m": {"s": {("x", "y"): 1.0}}}, "m", "m", ("s",))
     assert same["diff"] == 0.0 and same["wins"] == same["losses"] == 0
     with pytest.raises(SystemExit, match="no method"):

@@ -11,7 +11,8 @@ method after matching, averaged over the sources.
 
 ``--paired A,B`` adds how sure "B beats A" is, on the same pairs: the difference of the mean
 AUC@5 over the held-out sources (and on strecha_full alone) with its 95 % paired bootstrap
-interval (``vsmatch.evaluate.paired_auc_difference``) and the pairs B wins / loses. A and B are
+interval (``vsmatch.evaluate.paired_auc_difference``) and the pairs B wins / loses; then the same
+for each held-out source alone. A and B are
 method names as the table prints them (with the folder in brackets when a method is in several).
 """
 from __future__ import annotations
@@ -104,7 +105,8 @@ def main(argv: list[str]) -> int:
             print("  ".join(str(x).ljust(n) for x, n in zip(r, w)))
     if pair_arg:
         a, _, b = pair_arg.partition(",")
-        for label, srcs in (("held-out mean", HELD_OUT), ("strecha_full", EXTRA)):
+        # Each held-out source alone too: a leave-one-source-out run is about one source.
+        for label, srcs in (("held-out mean", HELD_OUT), *((h, (h,)) for h in HELD_OUT), ("strecha_full", EXTRA)):
             if all(s in pairs for s in srcs):
                 d = paired(errors, a.strip(), b.strip(), srcs)
                 print(f"{b.strip()} - {a.strip()}, AUC@5 {label}: {100 * d['diff']:+.1f} "
