@@ -37,8 +37,8 @@ from .fusion import VSFusion, VSFusionLight
 from ..side import check_side_inputs
 from .visual import VCExtractor
 
-__all__ = ["VSFormerConfig", "VSFormer", "POINT_SCALES", "extent_scale", "unscale_essential", "load", "with_side_inputs", "DEFAULT_WEIGHTS", "MIN_POINTS",
-           "INJECT_KEYS"]
+__all__ = ["VSFormerConfig", "VSFormer", "load", "with_side_inputs", "DEFAULT_WEIGHTS", "MIN_POINTS",
+           "INJECT_KEYS", "POINT_SCALES", "extent_scale", "unscale_essential"]
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "vsformer_default.safetensors"
 MIN_POINTS = 16
