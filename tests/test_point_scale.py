@@ -129,6 +129,11 @@ def test_point_scale_round_trips_through_weights_and_training(tmp_path):
     train(TrainConfig(data=[str(cache)], out=str(out), steps=2, batch=2, save_every=100, threads=1,
                       essential_warmup=0, log_every=100, point_scale="extent", init="default"))
     assert load(out / "last.safetensors").config.point_scale == "extent"
+    from vsmatch.errors import InputError
+    from vsmatch.train import Trainer
+
+    with pytest.raises(InputError, match="unknown point scale 'image'"):
+        Trainer(TrainConfig(data=[str(cache)], out=str(tmp_path / "bad"), point_scale="image"))
 
 
 @pytest.mark.slow

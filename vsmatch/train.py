@@ -55,6 +55,7 @@ from vsmatch.data.augment import augment_pair, check_augmentations, flip_signs
 from vsmatch.data.cache import ConcatCache, PairCache
 from vsmatch.errors import InputError, VsmatchError
 from vsmatch.model.loss import LossConfig, MatchLoss, label_threshold
+from vsmatch.model.vsformer import POINT_SCALES
 
 __all__ = ["TrainConfig", "Trainer", "open_source", "DataStream", "collate", "train", "validate",
            "save_weights", "save_snapshot", "validation_errors", "load_state", "parameter_digest", "scheduled_lr"]
@@ -541,6 +542,8 @@ class Trainer:
         for c in self.stream.data.caches:
             if len(c) == 0:
                 raise InputError(f"training source {c.path} is empty")
+        if cfg.point_scale not in POINT_SCALES:  # before building anything
+            raise InputError(f"unknown point scale {cfg.point_scale!r} (choose from {', '.join(POINT_SCALES)})")
         self.net = _build_network(cfg, self.device)
         self.side_inputs = self.net.config.side_inputs
         self.lr = cfg.resolved_lr(self.world)
