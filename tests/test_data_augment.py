@@ -86,7 +86,7 @@ def test_flip_draws_are_deterministic_and_cover_every_case():
         check_augmentations(["mirror", "rot90"])
 
 
-def test_training_with_augmentation_keeps_the_batches_and_changes_the_inputs(item, tmp_path):
+def test_training_with_augmentation_keeps_the_batches_and_changes_the_inputs(item, tmp_path, monkeypatch):
     """--augment: same pairs and subsets as the run without it (its own random stream), other
     coordinates; an unknown name is a one-line error before any step."""
     cache = write_cache(tmp_path / "c.h5", [make_record(
@@ -95,12 +95,22 @@ def test_training_with_augmentation_keeps_the_batches_and_changes_the_inputs(ite
         item["ratios"][:96], item["mutual"][:96])] * 2, source="test")
     base = dict(data=[str(cache)], steps=6, batch=2, save_every=100, threads=1, essential_warmup=0,
                 log_every=100)
-    train(TrainConfig(out=str(tmp_path / "aug"), augment=["mirror", "rot180"], **base))
-    train(TrainConfig(out=str(tmp_path / "off"), **base))
     import csv
 
+    import vsmatch.train as train_module
+
+    seen: dict[str, list] = {"aug": [], "off": []}
+    real_collate = train_module.collate
+
+    def recording_collate(items, num_points, rng, *args, **kw):  # which pairs, which subsets
+        seen[run].append(([it["name0"] for it in items], rng.bit_generator.state["state"]))
+        return real_collate(items, num_points, rng, *args, **kw)
+
+    monkeypatch.setattr(train_module, "collate", recording_collate)
+    for run, extra in (("aug", {"augment": ["mirror", "rot180"]}), ("off", {})):
+        train(TrainConfig(out=str(tmp_path / run), **base, **extra))
+    assert len(seen["aug"]) == 6 and seen["aug"] == seen["off"]
     rows = {k: list(csv.DictReader((tmp_path / k / "log.csv").open())) for k in ("aug", "off")}
-    assert [r["n_points"] for r in rows["aug"]] == [r["n_points"] for r in rows["off"]]
     assert any(a["cls"] != o["cls"] for a, o in zip(rows["aug"], rows["off"]))
     # The flipped batch is the official collate of the flipped items.
     b = collate([augment_pair(item, ALL_FLIPS[3])], None, np.random.default_rng(0))

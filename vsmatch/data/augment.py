@@ -81,14 +81,11 @@ def augment_pair(item: dict, signs: np.ndarray) -> dict:
     col = np.concatenate([s[0], s[1]])  # per column of [x1, y1, x2, y2]
     out = dict(item)
     out["xs"] = (np.asarray(item["xs"]) * col).astype(np.asarray(item["xs"]).dtype)
-    if "virt" in item:
-        out["virt"] = (np.asarray(item["virt"]) * col).astype(np.asarray(item["virt"]).dtype)
-    det2 = float(np.prod(s[1]))
-    for key, new in (("R", lambda R: a2 @ R @ a1.T), ("t", lambda t: (a2 @ t.reshape(3)).reshape(t.shape)),
-                     ("E", lambda E: det2 * (a2 @ E @ a1.T))):
-        if key in item:
-            v = np.asarray(item[key])
-            out[key] = new(v.astype(np.float64)).astype(v.dtype)
+    out["virt"] = (np.asarray(item["virt"]) * col).astype(np.asarray(item["virt"]).dtype)
+    R, t, E = (np.asarray(item[k]) for k in ("R", "t", "E"))
+    out["R"] = (a2 @ R.astype(np.float64) @ a1.T).astype(R.dtype)
+    out["t"] = (a2 @ t.astype(np.float64).reshape(3)).reshape(t.shape).astype(t.dtype)
+    out["E"] = (np.prod(s[1]) * (a2 @ E.astype(np.float64) @ a1.T)).astype(E.dtype)
     out["img0"] = _flip_image(np.asarray(item["img0"]), *s[0])
     out["img1"] = _flip_image(np.asarray(item["img1"]), *s[1])
     return out
