@@ -15,7 +15,8 @@ import torch
 from vsmatch.data.build import synth_one
 from vsmatch.data.cache import PairCache, make_record, write_cache
 from vsmatch.errors import InputError
-from vsmatch.train import DataStream, TrainConfig, collate, load_state, save_weights, train, validate
+from vsmatch.train import (DataStream, TrainConfig, collate, load_state, save_weights, solved_pose_error, train,
+                           validate)
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -121,6 +122,23 @@ def test_validate_reports_auc_per_source(tiny_cache):
     res = validate(VSFormer(), [PairCache.open(tiny_cache)], max_pairs=2)
     assert set(res) == {"tiny", "mean"}
     assert 0.0 <= res["tiny"]["auc5"] <= 1.0 and res["tiny"]["pairs"] == 2
+
+
+def test_solved_pose_error_counts_a_failed_solve_as_inf():
+    """What validation and e_diagnosis score a pair by: the error of the solved pose, inf when the
+    solve raises (no E, no cheirality, singular) or gives a non-finite pose."""
+    from vsmatch.errors import DegenerateGeometryError
+
+    a = 0.1
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    it = {"R": R, "t": np.array([1.0, 0.0, 0.0])}
+    assert solved_pose_error(lambda: (R, np.array([2.0, 0.0, 0.0])), it) == pytest.approx(0.0, abs=1e-5)
+    assert solved_pose_error(lambda: (np.eye(3), it["t"]), it) == pytest.approx(np.degrees(a), rel=1e-4)
+    for exc in (DegenerateGeometryError("no cheirality"), np.linalg.LinAlgError("no E")):
+        def fail(exc=exc):
+            raise exc
+        assert solved_pose_error(fail, it) == float("inf")
+    assert solved_pose_error(lambda: (R, np.array([np.nan, 0.0, 0.0])), it) == float("inf")
 
 
 def test_ddp_two_processes_gloo_identical_weights(tiny_cache, tmp_path):

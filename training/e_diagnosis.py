@@ -27,13 +27,13 @@ import numpy as np
 import torch
 
 from vsmatch.data.cache import PairCache
-from vsmatch.errors import DegenerateGeometryError, VsmatchError
+from vsmatch.errors import DegenerateGeometryError
 from vsmatch.evaluate import pose_auc
 from vsmatch.geometry import pose_error_deg, pose_from_essential, weighted_eight_point
 from vsmatch.model import load
 from vsmatch.model.loss import label_threshold
 from vsmatch.runtime.torch_backend import scores_from_output
-from vsmatch.train import _pose_from_kept, collate
+from vsmatch.train import collate, pose_from_kept, solved_pose_error
 
 VAL = ("cache/strecha_val.h5", "cache/kitti_val.h5", "cache/middlebury_dino_val.h5")
 
@@ -91,12 +91,7 @@ def _poselib_error(it: dict, rows: np.ndarray) -> float:
     """Pose error (degrees) of PoseLib at 1 px on the given rows of the item; inf on failure."""
     if len(rows) < 5:
         return float("inf")
-    try:
-        R, t = _pose_from_kept(it, rows)
-    except (DegenerateGeometryError, VsmatchError, np.linalg.LinAlgError):
-        return float("inf")
-    e = pose_error_deg(R, t, it["R"], it["t"])
-    return e if np.isfinite(e) else float("inf")
+    return solved_pose_error(lambda: pose_from_kept(it, rows), it)
 
 
 def diagnose_kept(net, cache: PairCache, px: float) -> dict[str, float]:

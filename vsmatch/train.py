@@ -263,7 +263,7 @@ def _even_subset(n: int, k: int) -> list[int]:
     return sorted({int(round(v)) for v in np.linspace(0, n - 1, k)})
 
 
-def _pose_from_kept(it: dict, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def pose_from_kept(it: dict, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """PoseLib at 1 px on the kept correspondences of a cache item (the default method's
     robust stage): pixels are K x of the normalised (undistorted) points."""
     from vsmatch import robust
@@ -281,13 +281,26 @@ def _pose_from_kept(it: dict, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return R, t
 
 
+def solved_pose_error(solve, it: dict) -> float:
+    """Pose error (degrees) of ``solve()``'s (R, t) against the cache item's truth; inf when the
+    solve fails (no E, no cheirality, a singular system), so a failure counts in the AUC."""
+    from vsmatch.errors import DegenerateGeometryError
+    from vsmatch.geometry import pose_error_deg
+
+    try:
+        R, t = solve()
+    except (DegenerateGeometryError, VsmatchError, np.linalg.LinAlgError):
+        return float("inf")
+    e = pose_error_deg(R, t, it["R"], it["t"])
+    return e if np.isfinite(e) else float("inf")
+
+
 @torch.no_grad()
 def validation_errors(net: torch.nn.Module, caches: Sequence[PairCache], max_pairs: int = 40,
                       device: str = "cpu") -> dict[str, dict[str, list[float]]]:
     """Per-pair pose errors (degrees, inf for a failure) on each validation cache:
     {name: {"e_hat": [...], "kept_poselib": [...]}}, in the pairs' order (see :func:`validate`)."""
-    from vsmatch.errors import DegenerateGeometryError
-    from vsmatch.geometry import pose_error_deg, pose_from_essential
+    from vsmatch.geometry import pose_from_essential
     from vsmatch.runtime.torch_backend import scores_from_output
 
     was_training = net.training
@@ -309,14 +322,8 @@ def validation_errors(net: torch.nn.Module, caches: Sequence[PairCache], max_pai
                     k = max(5, len(yh) // 10)
                     mask = np.zeros(len(yh), bool)
                     mask[np.argsort(yh, kind="stable")[:k]] = True
-                for target, solve in ((errs, lambda: pose_from_essential(E, x[:, :2], x[:, 2:], mask)[:2]),
-                                      (kp_errs, lambda: _pose_from_kept(it, scores_from_output(out, len(x))[1]))):
-                    try:
-                        R, t = solve()
-                        e = pose_error_deg(R, t, it["R"], it["t"])
-                    except (DegenerateGeometryError, VsmatchError, np.linalg.LinAlgError):
-                        e = float("inf")
-                    target.append(e if np.isfinite(e) else float("inf"))
+                errs.append(solved_pose_error(lambda: pose_from_essential(E, x[:, :2], x[:, 2:], mask)[:2], it))
+                kp_errs.append(solved_pose_error(lambda: pose_from_kept(it, scores_from_output(out, len(x))[1]), it))
             res[Path(cache.path).stem] = {"e_hat": errs, "kept_poselib": kp_errs}
     finally:
         net.train(was_training)
