@@ -104,12 +104,16 @@ def main(argv: list[str]) -> int:
         for r in [head] + rows:
             print("  ".join(str(x).ljust(n) for x, n in zip(r, w)))
     if pair_arg:
-        a, _, b = pair_arg.partition(",")
+        a, _, b = (x.strip() for x in pair_arg.partition(","))
+        for m in (a, b):
+            if m not in errors:
+                raise SystemExit(f"--paired: no method {m!r} in the reports (have: {', '.join(sorted(errors))})")
         # Each held-out source alone too: a leave-one-source-out run is about one source.
         for label, srcs in (("held-out mean", HELD_OUT), *((h, (h,)) for h in HELD_OUT), ("strecha_full", EXTRA)):
-            if all(s in pairs for s in srcs):
-                d = paired(errors, a.strip(), b.strip(), srcs)
-                print(f"{b.strip()} - {a.strip()}, AUC@5 {label}: {100 * d['diff']:+.1f} "
+            # Only where both methods have the source (a leave-one-out run has one source).
+            if all(s in errors[m] for s in srcs for m in (a, b)):
+                d = paired(errors, a, b, srcs)
+                print(f"{b} - {a}, AUC@5 {label}: {100 * d['diff']:+.1f} "
                       f"[{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}] (95 % paired bootstrap), "
                       f"pairs won / lost {d['wins']} / {d['losses']}")
                 summary.setdefault("paired", {})[label] = {"a": a, "b": b, **d}
