@@ -367,3 +367,11 @@ def test_summarize_paired_compares_two_methods_on_the_same_pairs(tmp_path):
     assert same["diff"] == 0.0 and same["wins"] == same["losses"] == 0
     with pytest.raises(SystemExit, match="no method"):
         summ.paired({"m": {}}, "m", "n", ("s",))
+    # A leave-one-out report holds one source: only that source is paired (training/loso_unseen.sh).
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "kitti.json").write_text((tmp_path / "b" / "kitti.json").read_text())
+    assert summ.main([str(tmp_path / "a"), str(tmp_path / "c"), "--paired", "m (a),m (c)"]) == 0
+    one = json.loads((tmp_path / "c" / "summary.json").read_text())["paired"]
+    assert list(one) == ["kitti"] and one["kitti"]["wins"] == 12
+    with pytest.raises(SystemExit, match="no method 'n'"):
+        summ.main([str(tmp_path / "a"), "--paired", "m,n"])
