@@ -1,8 +1,8 @@
 #!/bin/sh
 # Leave-one-source-out runs (training/loso.sh) evaluated on EVERY pair of the source each one
 # left out, not only on its held-out part: Strecha 154 pairs, dino 149, KITTI 193 instead of
-# 26 / 39 / 57. The run never saw any image of that source, so all of its pairs are unseen, and
-# the paired intervals against the classic methods get about twice as tight. Repository root:
+# 26 / 39 / 57. The run never saw any image of that source, so all of its pairs are unseen: four
+# to six times the pairs for the paired comparison with the classic methods. Repository root:
 #   sh training/loso_unseen.sh [TAG ...]     (default _upright: runs/loso_upright_no_*)
 # Every classic method runs once per source on the same SIFT-2000 NN matches
 # (out/eval_classic_all/SOURCE.json); each run's best weights with vsformer+poselib go to

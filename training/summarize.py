@@ -59,11 +59,16 @@ def collect(dirs: list[Path], errors: dict | None = None) -> tuple[dict[str, dic
     return table, pairs
 
 
-def paired(errors: dict, a: str, b: str, sources: tuple[str, ...]) -> dict[str, float]:
-    """B against A on the pairs both have, per source in ``sources`` (see the module docstring)."""
-    for m in (a, b):
+def require_methods(errors: dict, *methods: str) -> None:
+    """Stop with a one-line message when a --paired method is in no report."""
+    for m in methods:
         if m not in errors:
             raise SystemExit(f"--paired: no method {m!r} in the reports (have: {', '.join(sorted(errors))})")
+
+
+def paired(errors: dict, a: str, b: str, sources: tuple[str, ...]) -> dict[str, float]:
+    """B against A on the pairs both have, per source in ``sources`` (see the module docstring)."""
+    require_methods(errors, a, b)
     ea, eb = {}, {}
     for src in sources:
         common = sorted(set(errors[a].get(src, {})) & set(errors[b].get(src, {})))
@@ -105,9 +110,7 @@ def main(argv: list[str]) -> int:
             print("  ".join(str(x).ljust(n) for x, n in zip(r, w)))
     if pair_arg:
         a, _, b = (x.strip() for x in pair_arg.partition(","))
-        for m in (a, b):
-            if m not in errors:
-                raise SystemExit(f"--paired: no method {m!r} in the reports (have: {', '.join(sorted(errors))})")
+        require_methods(errors, a, b)
         # Each held-out source alone too: a leave-one-source-out run is about one source.
         for label, srcs in (("held-out mean", HELD_OUT), *((h, (h,)) for h in HELD_OUT), ("strecha_full", EXTRA)):
             # Only where both methods have the source (a leave-one-out run has one source).
