@@ -27,9 +27,8 @@ import numpy as np
 import torch
 
 from vsmatch.data.cache import PairCache
-from vsmatch.errors import DegenerateGeometryError
 from vsmatch.evaluate import pose_auc
-from vsmatch.geometry import pose_error_deg, pose_from_essential, weighted_eight_point
+from vsmatch.geometry import pose_from_essential, weighted_eight_point
 from vsmatch.model import load
 from vsmatch.model.loss import label_threshold
 from vsmatch.runtime.torch_backend import scores_from_output
@@ -39,13 +38,9 @@ VAL = ("cache/strecha_val.h5", "cache/kitti_val.h5", "cache/middlebury_dino_val.
 
 
 def _pose_error(E: np.ndarray, x: np.ndarray, vote: np.ndarray, it: dict) -> float:
-    """Pose error (degrees) of E with the ``vote`` rows of x deciding cheirality; inf when
-    no candidate puts a point in front of both cameras."""
-    try:
-        R, t, _ = pose_from_essential(E, x[:, :2], x[:, 2:], mask=vote)
-    except DegenerateGeometryError:
-        return float("inf")
-    return pose_error_deg(R, t, it["R"], it["t"])
+    """Pose error (degrees) of E with the ``vote`` rows of x deciding cheirality; inf when the
+    pose cannot be recovered (no candidate puts a point in front of both cameras)."""
+    return solved_pose_error(lambda: pose_from_essential(E, x[:, :2], x[:, 2:], mask=vote)[:2], it)
 
 
 def _solve(x: np.ndarray, w: np.ndarray, vote: np.ndarray, it: dict) -> float:

@@ -53,12 +53,13 @@ from torch import Tensor
 
 from vsmatch.data.augment import augment_pair, check_augmentations, flip_signs
 from vsmatch.data.cache import ConcatCache, PairCache
-from vsmatch.errors import InputError, VsmatchError
+from vsmatch.errors import DegenerateGeometryError, InputError, VsmatchError
 from vsmatch.model.loss import LossConfig, MatchLoss, label_threshold
 from vsmatch.model.vsformer import POINT_SCALES
 
 __all__ = ["TrainConfig", "Trainer", "open_source", "DataStream", "collate", "train", "validate",
-           "save_weights", "save_snapshot", "validation_errors", "load_state", "parameter_digest", "scheduled_lr"]
+           "save_weights", "save_snapshot", "validation_errors", "pose_from_kept", "solved_pose_error",
+           "load_state", "parameter_digest", "scheduled_lr"]
 
 VAL_INLIER_TH = 3e-5  # official AUC-path inlier mask on y_hat (config.thr)
 # What picks best.safetensors: the network's own E ("e_hat", the official criterion) or PoseLib
@@ -284,7 +285,6 @@ def pose_from_kept(it: dict, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def solved_pose_error(solve, it: dict) -> float:
     """Pose error (degrees) of ``solve()``'s (R, t) against the cache item's truth; inf when the
     solve fails (no E, no cheirality, a singular system), so a failure counts in the AUC."""
-    from vsmatch.errors import DegenerateGeometryError
     from vsmatch.geometry import pose_error_deg
 
     try:
