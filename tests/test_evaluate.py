@@ -331,6 +331,16 @@ def test_paired_auc_difference_cancels_what_both_share_and_brackets_the_gain():
         paired_auc_difference({"s": [1.0]}, {"s": [1.0, 2.0]})
     with pytest.raises(ValueError, match="sources"):
         paired_auc_difference({"s": [1.0]}, {"t": [1.0]})
+    # Several runs of B (seeds): their mean AUC against A's, every run's pairs counted.
+    worse = {k: [e * 2 for e in v] for k, v in a.items()}
+    m = paired_auc_difference(a, [b, worse], resamples=200)
+    want = np.mean([(pose_auc(b[k], (5.0,))[0] + pose_auc(worse[k], (5.0,))[0]) / 2
+                    - pose_auc(a[k], (5.0,))[0] for k in a])
+    assert m["diff"] == pytest.approx(want) and m["lo"] <= m["diff"] <= m["hi"] and m["runs"] == 2
+    assert m["wins"] == 70 and m["losses"] == 70
+    assert paired_auc_difference(a, [b], resamples=200) == d | {"runs": 1}
+    with pytest.raises(ValueError, match="pairs"):
+        paired_auc_difference({"s": [1.0]}, [{"s": [1.0]}, {"s": [1.0, 2.0]}])
 
 
 def test_summarize_paired_compares_two_methods_on_the_same_pairs(tmp_path):
@@ -375,3 +385,11 @@ def test_summarize_paired_compares_two_methods_on_the_same_pairs(tmp_path):
     assert list(one) == ["kitti"] and one["kitti"]["wins"] == 12
     with pytest.raises(SystemExit, match="no method 'n'"):
         summ.main([str(tmp_path / "a"), "--paired", "m,n"])
+    # B as the mean of several runs (seeds): here b's errors twice, so exactly b's difference.
+    assert summ.main([str(tmp_path / "a"), str(tmp_path / "b"), str(tmp_path / "c"),
+                      "--paired", "m (a),m (b),m (b)"]) == 0
+    two = json.loads((tmp_path / "c" / "summary.json").read_text())["paired"]
+    assert two["held-out mean"]["diff"] == pytest.approx(got["diff"]) and two["held-out mean"]["runs"] == 2
+    assert two["held-out mean"]["wins"] == 72 and two["held-out mean"]["b"] == ["m (b)", "m (b)"]
+    with pytest.raises(SystemExit, match="needs A,B"):
+        summ.main([str(tmp_path / "a"), "--paired", "m"])

@@ -9,6 +9,9 @@
 # out/loso${TAG}_no_X_unseen/SOURCE.json; then, per run, the table and the paired comparison
 # with ratio+poselib on that source (training/summarize.py --paired). A report that exists is
 # not run again (delete it to redo it). UNSEEN_EVERY=K evaluates every K-th pair only (a check).
+# UNSEEN_SEEDS=1 says the TAGs are one recipe with other seeds: each source is then also
+# compared by the mean over those runs (summarize.py --paired A,B1,B2,...), e.g.
+#   UNSEEN_SEEDS=1 sh training/loso_unseen.sh _upright _upright_seed3 _upright_seed4
 cd "$(dirname "$0")/.." || exit 1
 export OMP_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE
 D=../shared/data
@@ -35,3 +38,20 @@ for TAG in ${*:-_upright}; do
     python training/summarize.py "$CL" "$OUT" --paired "ratio+poselib,vsformer+poselib" || exit 1
   done
 done
+if [ -n "${UNSEEN_SEEDS:-}" ]; then
+  for run in no_strecha no_dino no_kitti; do
+    src=$(source_of $run)
+    dirs="" names=""
+    for TAG in ${*:-_upright}; do
+      OUT="out/loso${TAG}_${run}_unseen${UNSEEN_EVERY:+_every$UNSEEN_EVERY}"
+      test -f "$OUT/$src.json" || continue
+      dirs="$dirs $OUT"
+      names="$names,vsformer+poselib ($(basename "$OUT"))"
+    done
+    test -n "$dirs" || continue
+    echo "== the mean of the runs above on every $src pair"
+    # One run alone gets no folder suffix in the table: fall back to its plain method name.
+    case "$names" in *,*,*) ;; *) names=",vsformer+poselib" ;; esac
+    python training/summarize.py "$CL" $dirs --paired "ratio+poselib$names" | tail -1 || exit 1
+  done
+fi

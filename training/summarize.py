@@ -1,6 +1,6 @@
 """One table from several ``vsmatch eval --json`` runs over the same sources.
 
-    python training/summarize.py DIR [DIR ...] [--markdown] [--paired A,B]
+    python training/summarize.py DIR [DIR ...] [--markdown] [--paired A,B[,B2,...]]
 
 Each DIR holds one report per source (NAME.json, as ``training/eval_heldout.sh`` writes).
 Methods are taken from every DIR (a classic run and a network run on the same matches merge
@@ -14,6 +14,9 @@ AUC@5 over the held-out sources (and on strecha_full alone) with its 95 % paired
 interval (``vsmatch.evaluate.paired_auc_difference``) and the pairs B wins / loses; then the same
 for each held-out source alone. A and B are
 method names as the table prints them (with the folder in brackets when a method is in several).
+``--paired A,B,B2,...`` takes B as the mean of several runs (the same recipe with other seeds,
+each in its own folder): the difference is mean-over-runs AUC minus A's, on the pairs every one
+of them has, so one lucky seed cannot carry the claim.
 """
 from __future__ import annotations
 
@@ -66,17 +69,23 @@ def require_methods(errors: dict, *methods: str) -> None:
             raise SystemExit(f"--paired: no method {m!r} in the reports (have: {', '.join(sorted(errors))})")
 
 
-def paired(errors: dict, a: str, b: str, sources: tuple[str, ...]) -> dict[str, float]:
-    """B against A on the pairs both have, per source in ``sources`` (see the module docstring)."""
-    require_methods(errors, a, b)
-    ea, eb = {}, {}
+def paired(errors: dict, a: str, b: str | list[str], sources: tuple[str, ...]) -> dict[str, float]:
+    """B against A on the pairs all of them have, per source in ``sources``; a list of B
+    methods is several runs of B, compared by their mean (see the module docstring)."""
+    bs = [b] if isinstance(b, str) else list(b)
+    require_methods(errors, a, *bs)
+    ea, ebs = {}, [{} for _ in bs]
     for src in sources:
-        common = sorted(set(errors[a].get(src, {})) & set(errors[b].get(src, {})))
+        common = set(errors[a].get(src, {}))
+        for m in bs:
+            common &= set(errors[m].get(src, {}))
         if not common:
-            raise SystemExit(f"--paired: {a!r} and {b!r} share no pair of {src}")
+            raise SystemExit(f"--paired: {a!r} and {', '.join(map(repr, bs))} share no pair of {src}")
+        common = sorted(common)
         ea[src] = [errors[a][src][k] for k in common]
-        eb[src] = [errors[b][src][k] for k in common]
-    return paired_auc_difference(ea, eb)
+        for eb, m in zip(ebs, bs):
+            eb[src] = [errors[m][src][k] for k in common]
+    return paired_auc_difference(ea, ebs if len(bs) > 1 else ebs[0])
 
 
 def main(argv: list[str]) -> int:
@@ -109,17 +118,20 @@ def main(argv: list[str]) -> int:
         for r in [head] + rows:
             print("  ".join(str(x).ljust(n) for x, n in zip(r, w)))
     if pair_arg:
-        a, _, b = (x.strip() for x in pair_arg.partition(","))
-        require_methods(errors, a, b)
+        a, *bs = (x.strip() for x in pair_arg.split(","))
+        if not bs:
+            raise SystemExit(f"--paired needs A,B (two or more method names), got {pair_arg!r}")
+        require_methods(errors, a, *bs)
+        b = bs[0] if len(bs) == 1 else f"mean of {len(bs)} runs of {bs[0].split(' (')[0]}"
         # Each held-out source alone too: a leave-one-source-out run is about one source.
         for label, srcs in (("held-out mean", HELD_OUT), *((h, (h,)) for h in HELD_OUT), ("strecha_full", EXTRA)):
             # Only where both methods have the source (a leave-one-out run has one source).
-            if all(s in errors[m] for s in srcs for m in (a, b)):
-                d = paired(errors, a, b, srcs)
+            if all(s in errors[m] for s in srcs for m in (a, *bs)):
+                d = paired(errors, a, bs, srcs)
                 print(f"{b} - {a}, AUC@5 {label}: {100 * d['diff']:+.1f} "
                       f"[{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}] (95 % paired bootstrap), "
                       f"pairs won / lost {d['wins']} / {d['losses']}")
-                summary.setdefault("paired", {})[label] = {"a": a, "b": b, **d}
+                summary.setdefault("paired", {})[label] = {"a": a, "b": bs[0] if len(bs) == 1 else bs, **d}
     if dirs:
         (dirs[-1] / "summary.json").write_text(json.dumps(summary, indent=1))
     return 0

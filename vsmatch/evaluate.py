@@ -82,7 +82,7 @@ def pose_auc(errors: Iterable[float | None], thresholds: Sequence[float] = AUC_T
 
 def paired_auc_difference(
     a: dict[str, Sequence[float | None]],
-    b: dict[str, Sequence[float | None]],
+    b: dict[str, Sequence[float | None]] | Sequence[dict[str, Sequence[float | None]]],
     threshold: float = 5.0,
     resamples: int = 2000,
     seed: int = 0,
@@ -91,29 +91,39 @@ def paired_auc_difference(
     and its 95 % paired bootstrap interval.
 
     a, b: {source: per-pair errors}, the same pairs in the same order for both (failures None
-    or inf). Each resample draws every source's pairs with replacement, the same draw for A and
-    B, so what the two have in common (a pair that is hard for both) cancels. Returns
-    {"diff", "lo", "hi", "wins", "losses"} (fractions; wins / losses: pairs where B's error is
-    lower / higher than A's).
+    or inf). b may also be a list of such dicts, several runs of B (training seeds): then B's
+    AUC is the mean over the runs, so the interval covers both the pairs and those runs' spread
+    of weights (not the spread of seeds never run). Each resample draws every source's pairs
+    with replacement, the same draw for A and every B, so what they have in common (a pair that
+    is hard for all) cancels. Returns {"diff", "lo", "hi", "wins", "losses", "runs"} (fractions;
+    wins / losses: pairs where B's error is lower / higher than A's, counted over every run).
     """
-    if a.keys() != b.keys():
-        raise ValueError(f"different sources: {sorted(a)} vs {sorted(b)}")
+    runs = [b] if isinstance(b, dict) else list(b)
+    if not runs:
+        raise ValueError("no run of B")
+    for r in runs:
+        if a.keys() != r.keys():
+            raise ValueError(f"different sources: {sorted(a)} vs {sorted(r)}")
     ea = {k: _as_errors(v) for k, v in a.items()}
-    eb = {k: _as_errors(v) for k, v in b.items()}
+    ebs = [{k: _as_errors(v) for k, v in r.items()} for r in runs]
     for k in ea:
-        if len(ea[k]) != len(eb[k]) or not len(ea[k]):
-            raise ValueError(f"source {k}: {len(ea[k])} vs {len(eb[k])} pairs (need the same, > 0)")
+        for eb in ebs:
+            if len(ea[k]) != len(eb[k]) or not len(ea[k]):
+                raise ValueError(f"source {k}: {len(ea[k])} vs {len(eb[k])} pairs (need the same, > 0)")
+
+    def auc(e: np.ndarray) -> float:
+        return pose_auc(e, (threshold,))[0]
 
     def diff(idx: dict[str, np.ndarray]) -> float:
-        return float(np.mean([pose_auc(eb[k][i], (threshold,))[0] - pose_auc(ea[k][i], (threshold,))[0]
-                              for k, i in idx.items()]))
+        return float(np.mean([np.mean([auc(eb[k][i]) for eb in ebs]) - auc(ea[k][i]) for k, i in idx.items()]))
 
     rng = np.random.default_rng(seed)
     boots = [diff({k: rng.integers(0, len(v), len(v)) for k, v in ea.items()}) for _ in range(resamples)]
     lo, hi = np.quantile(boots, [0.025, 0.975])
-    both = [(x, y) for k in ea for x, y in zip(ea[k], eb[k])]
+    both = [(x, y) for eb in ebs for k in ea for x, y in zip(ea[k], eb[k])]
     return {"diff": diff({k: np.arange(len(v)) for k, v in ea.items()}), "lo": float(lo), "hi": float(hi),
-            "wins": int(sum(y < x for x, y in both)), "losses": int(sum(y > x for x, y in both))}
+            "wins": int(sum(y < x for x, y in both)), "losses": int(sum(y > x for x, y in both)),
+            "runs": len(ebs)}
 
 
 def accuracy_at(errors: Iterable[float | None], threshold: float) -> float:
