@@ -106,10 +106,10 @@ def paired_auc_difference(
             raise ValueError(f"different sources: {sorted(a)} vs {sorted(r)}")
     ea = {k: _as_errors(v) for k, v in a.items()}
     ebs = [{k: _as_errors(v) for k, v in r.items()} for r in runs]
-    for k in ea:
+    for k, e in ea.items():
         for eb in ebs:
-            if len(ea[k]) != len(eb[k]) or not len(ea[k]):
-                raise ValueError(f"source {k}: {len(ea[k])} vs {len(eb[k])} pairs (need the same, > 0)")
+            if len(e) != len(eb[k]) or not len(e):
+                raise ValueError(f"source {k}: {len(e)} vs {len(eb[k])} pairs (need the same, > 0)")
 
     def auc(e: np.ndarray) -> float:
         return pose_auc(e, (threshold,))[0]
