@@ -8,7 +8,8 @@
 # (out/eval_classic_all/SOURCE.json); each run's best weights with vsformer+poselib go to
 # out/loso${TAG}_no_X_unseen/SOURCE.json; then, per run, the table and the paired comparison
 # with ratio+poselib on that source (training/summarize.py --paired). A report that exists is
-# not run again (delete it to redo it). UNSEEN_EVERY=K evaluates every K-th pair only (a check).
+# not run again (delete it to redo it). UNSEEN_EVERY=K evaluates every K-th pair only (a check);
+# UNSEEN_WORKERS=2 runs each evaluation in two processes (the same results; for an idle machine).
 # UNSEEN_SEEDS=1 says the TAGs are one recipe with other seeds: each source is then also
 # compared by the mean over those runs (summarize.py --paired A,B1,B2,...), e.g.
 #   UNSEEN_SEEDS=1 sh training/loso_unseen.sh _upright _upright_seed3 _upright_seed4
@@ -24,7 +25,8 @@ evaluate() {  # SOURCE METHODS WEIGHTS OUTDIR
   mkdir -p "$4"
   test -f "$4/$1.json" && return 0
   vsmatch eval "$D/$1/pairs_gt.txt" --root "$D/$1" --methods "$2" --weights "$3" \
-    ${UNSEEN_EVERY:+--every "$UNSEEN_EVERY"} --cache-dir cache/features --json "$4/$1.json" -q || exit 1
+    ${UNSEEN_EVERY:+--every "$UNSEEN_EVERY"} ${UNSEEN_WORKERS:+--workers "$UNSEEN_WORKERS"} \
+    --cache-dir cache/features --json "$4/$1.json" -q || exit 1
 }
 for TAG in ${*:-_upright}; do
   for run in no_strecha no_dino no_kitti; do
