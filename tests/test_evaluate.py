@@ -338,7 +338,7 @@ def test_paired_auc_difference_cancels_what_both_share_and_brackets_the_gain():
                     - pose_auc(a[k], (5.0,))[0] for k in a])
     assert m["diff"] == pytest.approx(want) and m["lo"] <= m["diff"] <= m["hi"] and m["runs"] == 2
     assert m["wins"] == 70 and m["losses"] == 70
-    assert paired_auc_difference(a, [b], resamples=200) == d | {"runs": 1}
+    assert paired_auc_difference(a, [b], resamples=200) == d and d["runs"] == 1
     with pytest.raises(ValueError, match="pairs"):
         paired_auc_difference({"s": [1.0]}, [{"s": [1.0]}, {"s": [1.0, 2.0]}])
 

@@ -85,7 +85,7 @@ def paired(errors: dict, a: str, b: str | list[str], sources: tuple[str, ...]) -
         ea[src] = [errors[a][src][k] for k in common]
         for eb, m in zip(ebs, bs):
             eb[src] = [errors[m][src][k] for k in common]
-    return paired_auc_difference(ea, ebs if len(bs) > 1 else ebs[0])
+    return paired_auc_difference(ea, ebs)
 
 
 def main(argv: list[str]) -> int:
