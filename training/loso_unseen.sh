@@ -50,10 +50,9 @@ if [ -n "${UNSEEN_SEEDS:-}" ]; then
       dirs="$dirs $OUT"
       names="$names,vsformer+poselib ($(basename "$OUT"))"
     done
-    test -n "$dirs" || continue
+    # A mean needs two runs (one alone is already paired above).
+    case "$names" in *,*,*) ;; *) continue ;; esac
     echo "== the mean of the runs above on every $src pair"
-    # One run alone gets no folder suffix in the table: fall back to its plain method name.
-    case "$names" in *,*,*) ;; *) names=",vsformer+poselib" ;; esac
     python training/summarize.py "$CL" $dirs --paired "ratio+poselib$names" | tail -1 || exit 1
   done
 fi

@@ -122,7 +122,7 @@ def main(argv: list[str]) -> int:
         if not bs:
             raise SystemExit(f"--paired needs A,B (two or more method names), got {pair_arg!r}")
         require_methods(errors, a, *bs)
-        b = bs[0] if len(bs) == 1 else f"mean of {len(bs)} runs of {bs[0].split(' (')[0]}"
+        b, b_json = (bs[0], bs[0]) if len(bs) == 1 else (f"mean of {len(bs)} runs of {bs[0].split(' (')[0]}", bs)
         # Each held-out source alone too: a leave-one-source-out run is about one source.
         for label, srcs in (("held-out mean", HELD_OUT), *((h, (h,)) for h in HELD_OUT), ("strecha_full", EXTRA)):
             # Only where both methods have the source (a leave-one-out run has one source).
@@ -131,7 +131,7 @@ def main(argv: list[str]) -> int:
                 print(f"{b} - {a}, AUC@5 {label}: {100 * d['diff']:+.1f} "
                       f"[{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}] (95 % paired bootstrap), "
                       f"pairs won / lost {d['wins']} / {d['losses']}")
-                summary.setdefault("paired", {})[label] = {"a": a, "b": bs[0] if len(bs) == 1 else bs, **d}
+                summary.setdefault("paired", {})[label] = {"a": a, "b": b_json, **d}
     if dirs:
         (dirs[-1] / "summary.json").write_text(json.dumps(summary, indent=1))
     return 0
