@@ -13,11 +13,19 @@
 # UNSEEN_SEEDS=1 says the TAGs are one recipe with other seeds: each source is then also
 # compared by the mean over those runs (summarize.py --paired A,B1,B2,...), e.g.
 #   UNSEEN_SEEDS=1 sh training/loso_unseen.sh _upright _upright_seed3 _upright_seed4
+# UNSEEN_CHECKPOINT=last takes each run's last weights instead of its best: a run validated more
+# than once picks "best" on a held-out split that includes the left-out source's held-out pairs,
+# so only its last weights are chosen without looking at that source (reports: ..._unseen_last).
 cd "$(dirname "$0")/.." || exit 1
 export OMP_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE
 D=../shared/data
 CLASSIC=ransac,magsac,accurate,poselib,ratio+ransac,ratio+magsac,ratio+accurate,ratio+poselib
 CL=out/eval_classic_all${UNSEEN_EVERY:+_every$UNSEEN_EVERY}
+case "${UNSEEN_CHECKPOINT:-best}" in
+  best) SUFFIX="" ;;
+  last) SUFFIX=_last ;;
+  *) echo "UNSEEN_CHECKPOINT must be best or last, got $UNSEEN_CHECKPOINT" >&2; exit 2 ;;
+esac
 source_of() {  # run suffix -> source folder
   case "$1" in no_strecha) echo strecha ;; no_dino) echo middlebury_dino ;; no_kitti) echo kitti ;; esac
 }
@@ -30,10 +38,10 @@ evaluate() {  # SOURCE METHODS WEIGHTS OUTDIR
 }
 for TAG in ${*:-_upright}; do
   for run in no_strecha no_dino no_kitti; do
-    W="runs/loso${TAG}_$run/best.safetensors"
+    W="runs/loso${TAG}_$run/${UNSEEN_CHECKPOINT:-best}.safetensors"
     test -f "$W" || continue
     src=$(source_of $run)
-    OUT="out/loso${TAG}_${run}_unseen${UNSEEN_EVERY:+_every$UNSEEN_EVERY}"
+    OUT="out/loso${TAG}_${run}_unseen${UNSEEN_EVERY:+_every$UNSEEN_EVERY}$SUFFIX"
     evaluate "$src" "$CLASSIC" default "$CL"
     evaluate "$src" vsformer+poselib "$W" "$OUT"
     echo "== loso${TAG}_$run on every $src pair"
@@ -45,7 +53,7 @@ if [ -n "${UNSEEN_SEEDS:-}" ]; then
     src=$(source_of $run)
     dirs="" names=""
     for TAG in ${*:-_upright}; do
-      OUT="out/loso${TAG}_${run}_unseen${UNSEEN_EVERY:+_every$UNSEEN_EVERY}"
+      OUT="out/loso${TAG}_${run}_unseen${UNSEEN_EVERY:+_every$UNSEEN_EVERY}$SUFFIX"
       test -f "$OUT/$src.json" || continue
       dirs="$dirs $OUT"
       names="$names,vsformer+poselib ($(basename "$OUT"))"
