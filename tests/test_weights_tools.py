@@ -155,3 +155,36 @@ def test_verify_cli_passes_and_detects_a_change(tmp_path, small_reference, offic
     r = run_tool("verify", bad, small_reference)
     assert r.returncode == 1, r.stdout + r.stderr
     assert "FAIL" in r.stdout
+
+
+def test_half_stores_float16_parameters_and_keeps_the_outputs(tmp_path):
+    """``half``: parameters stored as float16 (about half the bytes), BatchNorm buffers kept
+    float32, the loaded network exactly the original with each parameter rounded to float16;
+    a file that is not a vsmatch safetensors is refused with a one-line error and exit 2. (How
+    much the rounding moves the evaluation is a property of the weights: see the model card.)"""
+    from safetensors import safe_open
+
+    src = REPO / "vsmatch" / "weights" / "vsformer_default.safetensors"
+    out = tmp_path / "half.safetensors"
+    r = run_tool("half", src, out)
+    assert r.returncode == 0, r.stderr
+    assert 0.45 < out.stat().st_size / src.stat().st_size < 0.55, r.stdout
+    with safe_open(str(out), framework="pt") as fh:
+        dtypes = {k: fh.get_tensor(k).dtype for k in fh.keys()}
+        meta = fh.metadata()
+    assert dtypes["embed.linear.weight"] == torch.float16
+    assert all(d == torch.float32 for k, d in dtypes.items() if k.endswith(("running_mean", "running_var")))
+    assert meta["stored_dtype"].startswith("float16") and len(meta["halved_from_sha256"]) == 64
+    full, half = load(src), load(out)
+    assert next(half.parameters()).dtype == torch.float32
+    # Exactly the float16 rounding of every parameter, the buffers untouched.
+    for (k, a), b in zip(full.state_dict().items(), half.state_dict().values()):
+        want = a.half().float() if a.dtype == torch.float32 and not k.endswith(
+            ("running_mean", "running_var", "num_batches_tracked")) else a
+        assert torch.equal(b, want), k
+    assert any(not torch.equal(a, b) for a, b in zip(full.state_dict().values(), half.state_dict().values()))
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"not a safetensors file")
+    r = run_tool("half", bad, tmp_path / "x.safetensors")
+    assert r.returncode == 2 and r.stderr.startswith("error: ") and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "x.safetensors").exists()

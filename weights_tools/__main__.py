@@ -1,6 +1,7 @@
 """``python -m weights_tools``: convert, inspect and verify VSFormer weights.
 
     convert OFFICIAL.pth OUT.safetensors [--variant default|light]
+    half IN.safetensors OUT.safetensors   (float16 storage of the parameters: half the bytes)
     inspect FILE                       (.safetensors or official .pth)
     verify CHECKPOINT REFERENCE.npz [--variant default|light] [--device cpu|cuda] [--reference-path]
 
@@ -24,6 +25,15 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         f"wrote {args.dst}: {meta['variant']} VSFormer, {int(meta['num_parameters']):,} parameters "
         f"(source sha256 {meta['source_sha256'][:16]}...)"
     )
+    return 0
+
+
+def _cmd_half(args: argparse.Namespace) -> int:
+    from .convert import half_file
+
+    half_file(args.src, args.dst)
+    before, after = Path(args.src).stat().st_size, Path(args.dst).stat().st_size
+    print(f"wrote {args.dst}: {after:,} bytes ({after / before:.0%} of {before:,}), parameters as float16")
     return 0
 
 
@@ -84,6 +94,10 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("dst")
     c.add_argument("--variant", choices=["default", "light"], default=None, help="expected variant (auto-detected)")
     c.set_defaults(fn=_cmd_convert)
+    h = sub.add_parser("half", help="vsmatch .safetensors -> the same with float16 parameters (half the size)")
+    h.add_argument("src")
+    h.add_argument("dst")
+    h.set_defaults(fn=_cmd_half)
     i = sub.add_parser("inspect", help="variant, parameter count and metadata of a weights file")
     i.add_argument("file")
     i.set_defaults(fn=_cmd_inspect)

@@ -19,7 +19,7 @@ from vsmatch.model.official import (  # noqa: F401 - the tools' public names
     read_official,
 )
 
-__all__ = ["convert_file", "metadata_json", "key_map", "detect_variant", "read_official",
+__all__ = ["convert_file", "half_file", "metadata_json", "key_map", "detect_variant", "read_official",
            "convert_state_dict", "load_official", "file_sha256", "OFFICIAL_PARAMS"]
 
 
@@ -42,6 +42,43 @@ def convert_file(src: str | Path, dst: str | Path, variant: str | None = None) -
     }
     dst.parent.mkdir(parents=True, exist_ok=True)
     save_file(sd, str(dst), metadata=meta)
+    return meta
+
+
+def half_file(src: str | Path, dst: str | Path) -> dict[str, str]:
+    """A vsmatch safetensors file with its float32 parameters stored as float16: half the bytes
+    (what a repository with a size budget can afford to commit). BatchNorm's running statistics
+    stay float32: some running means are ~1e-8, below float16's smallest normal value. The
+    loader casts every tensor back to float32, so inference runs in float32 on the rounded
+    weights (relative rounding error <= 2**-11 per weight). Written atomically; returns the
+    metadata written."""
+    import os
+
+    import torch
+    from safetensors.torch import save_file
+
+    from vsmatch.errors import WeightsError
+    from vsmatch.model.vsformer import build_from_state_dict, config_from_metadata, read_safetensors
+
+    src, dst = Path(src), Path(dst)
+    if not src.is_file():
+        raise WeightsError(f"weights file not found: {src}")
+    tensors, meta = read_safetensors(src)
+    if meta.get("format") != "vsmatch.vsformer":
+        raise WeightsError(f"{src} is not a vsmatch safetensors file (no format: vsmatch.vsformer metadata)")
+    build_from_state_dict(tensors, config_from_metadata(meta, src), src)  # refuses a file that does not fit
+    finite = torch.finfo(torch.float16).max
+    for k, v in tensors.items():
+        if v.dtype == torch.float32 and not _is_buffer(k) and v.abs().max() > finite:
+            raise WeightsError(f"{src}: {k} has values beyond float16's range ({float(v.abs().max()):.3g})")
+    half = {k: (v.half() if v.dtype == torch.float32 and not _is_buffer(k) else v).contiguous()
+            for k, v in tensors.items()}
+    meta = dict(meta, stored_dtype="float16 (parameters; BatchNorm buffers float32)",
+                halved_from_sha256=file_sha256(src))
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".tmp")
+    save_file(half, str(tmp), metadata=meta)
+    os.replace(tmp, dst)
     return meta
 
 
