@@ -50,8 +50,8 @@ def half_file(src: str | Path, dst: str | Path) -> dict[str, str]:
     (what a repository with a size budget can afford to commit). BatchNorm's running statistics
     stay float32: some running means are ~1e-8, below float16's smallest normal value. The
     loader casts every tensor back to float32, so inference runs in float32 on the rounded
-    weights (relative rounding error <= 2**-11 per weight). Written atomically; returns the
-    metadata written."""
+    weights (error at most 2**-11 of a value above 6.1e-5, float16's smallest normal number,
+    and under 3e-8 below it). Written atomically; returns the metadata written."""
     import os
 
     import torch
