@@ -52,12 +52,11 @@ def half_file(src: str | Path, dst: str | Path) -> dict[str, str]:
     loader casts every tensor back to float32, so inference runs in float32 on the rounded
     weights (error at most 2**-11 of a value above 6.1e-5, float16's smallest normal number,
     and under 3e-8 below it). Written atomically; returns the metadata written."""
-    import os
-
     import torch
-    from safetensors.torch import save_file
+    from safetensors.torch import save
 
     from vsmatch.errors import WeightsError
+    from vsmatch.files import write_bytes_atomic
     from vsmatch.model.vsformer import build_from_state_dict, config_from_metadata, read_safetensors
 
     src, dst = Path(src), Path(dst)
@@ -76,9 +75,7 @@ def half_file(src: str | Path, dst: str | Path) -> dict[str, str]:
     meta = dict(meta, stored_dtype="float16 (parameters; BatchNorm buffers float32)",
                 halved_from_sha256=file_sha256(src))
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(dst.name + ".tmp")
-    save_file(half, str(tmp), metadata=meta)
-    os.replace(tmp, dst)
+    write_bytes_atomic(dst, save(half, metadata=meta))
     return meta
 
 
