@@ -157,7 +157,7 @@ def test_verify_cli_passes_and_detects_a_change(tmp_path, small_reference, offic
     assert "FAIL" in r.stdout
 
 
-def test_half_stores_float16_parameters_and_keeps_the_outputs(tmp_path):
+def test_half_rounds_each_parameter_to_float16_and_keeps_the_buffers(tmp_path):
     """``half``: parameters stored as float16 (about half the bytes), BatchNorm buffers kept
     float32, the loaded network exactly the original with each parameter rounded to float16;
     a file that is not a vsmatch safetensors is refused with a one-line error and exit 2. (How

@@ -38,7 +38,9 @@ def _cmd_half(args: argparse.Namespace) -> int:
 
 
 def _count(sd) -> int:
-    return sum(v.numel() for k, v in sd.items() if k.rsplit(".", 1)[-1] not in ("running_mean", "running_var", "num_batches_tracked"))
+    from .convert import _is_buffer
+
+    return sum(v.numel() for k, v in sd.items() if not _is_buffer(k))
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:

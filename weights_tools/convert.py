@@ -66,12 +66,12 @@ def half_file(src: str | Path, dst: str | Path) -> dict[str, str]:
     if meta.get("format") != "vsmatch.vsformer":
         raise WeightsError(f"{src} is not a vsmatch safetensors file (no format: vsmatch.vsformer metadata)")
     build_from_state_dict(tensors, config_from_metadata(meta, src), src)  # refuses a file that does not fit
-    finite = torch.finfo(torch.float16).max
-    for k, v in tensors.items():
-        if v.dtype == torch.float32 and not _is_buffer(k) and v.abs().max() > finite:
-            raise WeightsError(f"{src}: {k} has values beyond float16's range ({float(v.abs().max()):.3g})")
-    half = {k: (v.half() if v.dtype == torch.float32 and not _is_buffer(k) else v).contiguous()
-            for k, v in tensors.items()}
+    halved = {k for k, v in tensors.items() if v.dtype == torch.float32 and not _is_buffer(k)}
+    for k in halved:
+        peak = float(tensors[k].abs().max())
+        if peak > torch.finfo(torch.float16).max:
+            raise WeightsError(f"{src}: {k} has values beyond float16's range ({peak:.3g})")
+    half = {k: (v.half() if k in halved else v).contiguous() for k, v in tensors.items()}
     meta = dict(meta, stored_dtype="float16 (parameters; BatchNorm buffers float32)",
                 halved_from_sha256=file_sha256(src))
     dst.parent.mkdir(parents=True, exist_ok=True)
