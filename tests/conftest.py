@@ -75,17 +75,29 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 600) -> subpro
     )
 
 
-def network_input(folder: Path, index: int):
+def network_input(folder: Path, index: int, side_inputs: tuple[str, ...] = ()):
     """The network input of a real pair (SIFT NN matches, K-normalised) as the pipeline builds
-    it: x (1, N, 4) float32 and the two (1, 3, 120, 160) images."""
+    it: x (1, N, 4 + k) float32 (coordinates, then the k ``side_inputs`` columns of
+    ``vsmatch.side``) and the two (1, 3, 120, 160) images."""
     from vsmatch.camera import as_camera, normalize_points
     from vsmatch.features import FeatureCache, match_nn
+    from vsmatch.side import side_array
 
     p = read_gt_pair(folder, index)
     cache = FeatureCache()
     f0, f1 = cache.get(p["image0"]), cache.get(p["image1"])
-    m = match_nn(f0.features, f1.features).matches
+    nn = match_nn(f0.features, f1.features)
+    m = nn.matches
     x0 = normalize_points(f0.features.keypoints[m[:, 0]].astype(np.float64), as_camera(p["K0"]))
     x1 = normalize_points(f1.features.keypoints[m[:, 1]].astype(np.float64), as_camera(p["K1"]))
-    x = np.concatenate([x0, x1], 1).astype(np.float32)[None]
-    return x, f0.model_image[None], f1.model_image[None]
+    x = np.concatenate([x0, x1], 1).astype(np.float32)
+    if side_inputs:
+        x = np.concatenate([x, side_array(side_inputs, nn.ratios, nn.mutual, len(m))], 1)
+    return x[None], f0.model_image[None], f1.model_image[None]
+
+
+def prune(pruner, x: np.ndarray, img0: np.ndarray, img1: np.ndarray):
+    """``pruner`` on one pair from :func:`network_input` (batch dimension dropped; the side
+    columns passed as ``side`` when the pruner's weights take them)."""
+    k = len(pruner.side_inputs)
+    return pruner(x[0, :, :4], img0[0], img1[0], side=x[0, :, 4:] if k else None)

@@ -100,9 +100,10 @@ class _Recorder:
 
     def __init__(self, pruner) -> None:
         self.pruner, self.last = pruner, None
+        self.side_inputs = pruner.side_inputs
 
-    def __call__(self, *args):
-        self.last = self.pruner(*args)
+    def __call__(self, *args, **kwargs):
+        self.last = self.pruner(*args, **kwargs)
         return self.last
 
 
@@ -148,7 +149,7 @@ def test_cli_pair_same_pose_both_backends(exported, shared_data: Path, tmp_path:
     assert len(identical) == 2, f"kept sets differed on strecha pairs {flipped}: expected exact ties to be rare"
 
     for i in flipped:  # the differences must be float32 near-ties, nothing else
-        x, i0, i1 = network_input(shared_data / "strecha", i)
+        x, i0, i1 = network_input(shared_data / "strecha", i, exported.net.config.side_inputs)
         chk = compare(exported.pruner.run_graph(x, i0, i1), exported.net, x, i0, i1)
         assert chk.passed, (i, chk.failures)
 

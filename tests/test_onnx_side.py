@@ -59,19 +59,13 @@ def test_real_pair_meets_the_export_standard_and_the_cli_runs_both_backends(expo
     outputs may differ where a tie flips); ``vsmatch pair`` runs with both backends."""
     from conftest import read_gt_pair
     from vsmatch.export import compare
-    from vsmatch.features import FeatureCache, match_nn
     from vsmatch.model import load
-    from vsmatch.side import side_array
 
     w, onnx = exported
     pr = OnnxPruner(onnx)
     net = load(w).float().eval()
-    x, i0, i1 = network_input(shared_data / "strecha", 0)
+    xs, i0, i1 = network_input(shared_data / "strecha", 0, ("ratio", "mutual"))
     p = read_gt_pair(shared_data / "strecha", 0)
-    cache = FeatureCache()
-    m = match_nn(cache.get(p["image0"]).features, cache.get(p["image1"]).features)
-    side = side_array(("ratio", "mutual"), m.ratios, m.mutual, x.shape[1])
-    xs = np.concatenate([x, side[None]], axis=2)
     check = compare(pr.run_graph(xs, i0, i1), net, xs, i0, i1)
     assert check.passed, check.failures
     for backend in ("torch", "onnx"):
@@ -80,7 +74,7 @@ def test_real_pair_meets_the_export_standard_and_the_cli_runs_both_backends(expo
                     "--method", "vsformer+magsac", "--weights", w, "--backend", backend,
                     "--onnx", onnx, "--json", out, "-q")
         assert r.returncode == 0, r.stderr
-        assert len(json.loads(out.read_text())["scores"]) == x.shape[1]
+        assert len(json.loads(out.read_text())["scores"]) == xs.shape[1]
 
 
 def _k_file(folder, K):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import network_input, run_cli
+from conftest import network_input, prune, run_cli
 from vsmatch.errors import VsmatchError
 from vsmatch.model import DEFAULT_WEIGHTS, VSFormer
 from vsmatch.runtime import get_pruner
@@ -106,13 +106,13 @@ def test_default_path_passes_the_accuracy_guard(shared_data):
     assert auto.precision == choice.precision and auto.precision_reason == choice.reason
     agreements = []
     for index in (0, 5):
-        x, i0, i1 = network_input(shared_data / "strecha", index)
-        ref = fp32(x[0], i0[0], i1[0])
-        cand = bf16(x[0], i0[0], i1[0])
+        x, i0, i1 = network_input(shared_data / "strecha", index, auto.side_inputs)
+        ref = prune(fp32, x, i0, i1)
+        cand = prune(bf16, x, i0, i1)
         assert cand.scores.dtype == np.float32 and cand.E.dtype == np.float64
         agreements.append(kept_agreement(ref.kept, cand.kept))
         if auto.precision == "bf16":
-            out = auto(x[0], i0[0], i1[0])
+            out = prune(auto, x, i0, i1)
             assert kept_agreement(ref.kept, out.kept) >= MIN_KEPT_AGREEMENT
     assert all(0.5 < a <= 1.0 for a in agreements)
     if auto.precision == "fp32":

@@ -14,7 +14,7 @@ import torch
 
 from vsmatch.data.build import synth_one
 from vsmatch.data.cache import PairCache, make_record, write_cache
-from vsmatch.errors import InputError
+from vsmatch.errors import InputError, WeightsError
 from vsmatch.train import (DataStream, TrainConfig, collate, load_state, save_weights, solved_pose_error, train,
                            validate)
 
@@ -199,6 +199,23 @@ def test_side_input_run_from_init_weights_and_snapshot_resume(tiny_cache, tmp_pa
     assert st["lr_warm_from"] == 2
     with pytest.raises(InputError, match="not a training snapshot"):
         train(_cfg(tiny_cache, tmp_path / "c", steps=3), resume_from=str(init))
+    # Fine-tuning side-input weights needs no --side-inputs: the run takes the init's; asking
+    # for none explicitly would drop their columns, which is refused.
+    tuned = _cfg(tiny_cache, tmp_path / "e", steps=1, init=str(tmp_path / "a" / "last.safetensors"))
+    train(tuned)
+    assert load(tmp_path / "e" / "last.safetensors").config.side_inputs == ("ratio", "mutual")
+    with pytest.raises(WeightsError, match="dropping"):
+        train(_cfg(tiny_cache, tmp_path / "f", steps=1, side_inputs=[], init=tuned.init))
+    # A snapshot stored as float16 (weights_tools half: how the shipped weights are kept) is
+    # still one: the run goes on from its step, in float32.
+    from weights_tools.convert import half_file
+
+    half = tmp_path / "snapshot16.safetensors"
+    assert half_file(snap, half)["format"] == "vsmatch.train-snapshot"
+    summary = train(_cfg(tiny_cache, tmp_path / "d", steps=3, side_inputs=["ratio", "mutual"], lr=1e-3,
+                         lr_warmup=4), resume_from=str(half))
+    assert summary["step"] == 3 and [int(r["step"]) for r in _rows(tmp_path / "d" / "log.csv")] == [3]
+    assert next(load(tmp_path / "d" / "last.safetensors").parameters()).dtype == torch.float32
 
 
 def test_cosine_schedule_and_essential_weight_in_a_run(tiny_cache, tmp_path):

@@ -158,31 +158,44 @@ def test_verify_cli_passes_and_detects_a_change(tmp_path, small_reference, offic
 
 
 def test_half_rounds_each_parameter_to_float16_and_keeps_the_buffers(tmp_path):
-    """``half``: parameters stored as float16 (about half the bytes), BatchNorm buffers kept
-    float32, the loaded network exactly the original with each parameter rounded to float16;
-    a file that is not a vsmatch safetensors is refused with a one-line error and exit 2. (How
-    much the rounding moves the evaluation is a property of the weights: see the model card.)"""
+    """``half``: parameters stored as float16, BatchNorm buffers and the first stage
+    (``--keep-float32``, default ``embed.,encoder1.``) kept float32, the loaded network exactly
+    the original with each other parameter rounded to float16; ``--keep-float32 ''`` halves
+    every parameter (about half the bytes); a file that is not a vsmatch safetensors is refused
+    with a one-line error and exit 2. (How much the rounding moves the evaluation is a property
+    of the weights: see docs/training.md.)"""
     from safetensors import safe_open
 
-    src = REPO / "vsmatch" / "weights" / "vsformer_default.safetensors"
-    out = tmp_path / "half.safetensors"
-    r = run_tool("half", src, out)
-    assert r.returncode == 0, r.stderr
-    assert 0.45 < out.stat().st_size / src.stat().st_size < 0.55, r.stdout
-    with safe_open(str(out), framework="pt") as fh:
-        dtypes = {k: fh.get_tensor(k).dtype for k in fh.keys()}
-        meta = fh.metadata()
-    assert dtypes["embed.linear.weight"] == torch.float16
-    assert all(d == torch.float32 for k, d in dtypes.items() if k.endswith(("running_mean", "running_var")))
-    assert meta["stored_dtype"].startswith("float16") and len(meta["halved_from_sha256"]) == 64
-    full, half = load(src), load(out)
-    assert next(half.parameters()).dtype == torch.float32
-    # Exactly the float16 rounding of every parameter, the buffers untouched.
-    for (k, a), b in zip(full.state_dict().items(), half.state_dict().values()):
-        want = a.half().float() if a.dtype == torch.float32 and not k.endswith(
-            ("running_mean", "running_var", "num_batches_tracked")) else a
-        assert torch.equal(b, want), k
-    assert any(not torch.equal(a, b) for a, b in zip(full.state_dict().values(), half.state_dict().values()))
+    from vsmatch.model import VSFormer, VSFormerConfig
+    from vsmatch.train import save_weights
+
+    # A float32 file of its own (the shipped weights may already be stored as float16), with
+    # side inputs as the shipped configuration has them.
+    torch.manual_seed(0)
+    src = save_weights(VSFormer(VSFormerConfig(side_inputs=("ratio", "mutual"))), tmp_path / "float32.safetensors")
+    full = load(src)
+    buffers = ("running_mean", "running_var", "num_batches_tracked")
+    for keep, first_stage in ((None, ("embed.", "encoder1.")), ("", ())):
+        out = tmp_path / f"half{len(first_stage)}.safetensors"
+        r = run_tool("half", src, out, *(() if keep is None else ("--keep-float32", keep)))
+        assert r.returncode == 0, r.stderr
+        with safe_open(str(out), framework="pt") as fh:
+            dtypes = {k: fh.get_tensor(k).dtype for k in fh.keys()}
+            meta = fh.metadata()
+        assert all(d == torch.float32 for k, d in dtypes.items() if k.endswith(buffers[:2]))
+        # float16 exactly where not kept (k.startswith(()) is False: '' halves everything)
+        assert all((d == torch.float32) == k.startswith(first_stage) for k, d in dtypes.items()
+                   if not k.endswith(buffers))
+        assert meta["stored_dtype"].startswith("float16") and len(meta["halved_from_sha256"]) == 64
+        half = load(out)
+        assert next(half.parameters()).dtype == torch.float32
+        # Exactly the float16 rounding of every other parameter, the rest untouched.
+        for (k, a), b in zip(full.state_dict().items(), half.state_dict().values()):
+            want = a.half().float() if not k.endswith(buffers) and not k.startswith(first_stage) else a
+            assert torch.equal(b, want), k
+        assert any(not torch.equal(a, b) for a, b in zip(full.state_dict().values(), half.state_dict().values()))
+    assert 0.45 < (tmp_path / "half0.safetensors").stat().st_size / src.stat().st_size < 0.55
+    assert (tmp_path / "half0.safetensors").stat().st_size < (tmp_path / "half2.safetensors").stat().st_size
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"not a safetensors file")
     r = run_tool("half", bad, tmp_path / "x.safetensors")

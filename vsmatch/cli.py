@@ -428,9 +428,9 @@ def dataset_build_shared(data_root: Path, out_dir: Path, cache_dir: Path | None,
 @click.option("--threads", default=None, type=int, help="torch CPU threads.")
 @click.option("--variant", type=click.Choice(["default", "light"]), default="default", show_default=True)
 @click.option("--image-root", default=None, help="Root of official dumps' relative image paths.")
-@click.option("--side-inputs", default="", show_default=True,
-              help="Comma-separated side inputs of the first embedding: ratio, mutual (default none: "
-                   "the official network).")
+@click.option("--side-inputs", default=None,
+              help="Comma-separated side inputs of the first embedding: ratio, mutual; '' for none "
+                   "(the official network). Default: those of --init's weights, else none.")
 @click.option("--init", "init_weights", default=None,
               help="Start from these weights (default, a .safetensors or official .pth); side-input "
                    "columns they lack start at zero.")
@@ -441,7 +441,7 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
               num_points: int | None, lr: float | None, essential_warmup: int | None,
               val_every: int, val_pairs: int, save_every: int, seed: int, device: str,
               max_minutes: float | None, threads: int | None, variant: str,
-              image_root: str | None, side_inputs: str, init_weights: str | None,
+              image_root: str | None, side_inputs: str | None, init_weights: str | None,
               select: str, resume_from: Path | None, lr_warmup: int, essential_weight: float,
               lr_schedule: str, label_px: float | None, virtual_points: str, augment: str,
               point_scale: str) -> None:
@@ -456,7 +456,8 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
         essential_warmup=essential_warmup, val_every=val_every, val_pairs=val_pairs,
         save_every=save_every, seed=seed, device=device, max_minutes=max_minutes,
         threads=threads, variant=variant, image_root=image_root,
-        side_inputs=[n.strip() for n in side_inputs.split(",") if n.strip()], init=init_weights,
+        side_inputs=None if side_inputs is None else [n.strip() for n in side_inputs.split(",") if n.strip()],
+        init=init_weights,
         select=select, lr_warmup=lr_warmup, essential_weight=essential_weight,
         lr_schedule=lr_schedule, label_px=label_px, virtual_points=virtual_points,
         augment=[n.strip() for n in augment.split(",") if n.strip()], point_scale=point_scale,

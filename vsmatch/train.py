@@ -101,7 +101,7 @@ class TrainConfig:
     log_every: int = 10
     variant: str = "default"
     image_root: str | None = None  # for official dumps' relative image paths
-    side_inputs: list[str] = field(default_factory=list)  # vsmatch.side names
+    side_inputs: list[str] | None = None  # vsmatch.side names; None: those of init, else none
     init: str | None = None  # weights to start from (side-input columns added as zeros)
     select: str = "e_hat"  # validation figure that picks best.safetensors (VAL_SELECT)
     lr_warmup: int = 100  # steps of linear lr warm-up after a --resume-from snapshot
@@ -491,16 +491,22 @@ def _setup_device(cfg: TrainConfig, local: int, distributed: bool) -> str:
 
 def _build_network(cfg: TrainConfig, device: str) -> torch.nn.Module:
     """VSFormer of the run's variant, side inputs and point scale: seeded random init (identical on every
-    rank), or ``cfg.init``'s weights (side-input columns they lack start at zero)."""
+    rank), or ``cfg.init``'s weights (side-input columns they lack start at zero; with
+    ``cfg.side_inputs`` None the run takes theirs, so fine-tuning needs no flag to match them)."""
     from vsmatch.model import VSFormer, VSFormerConfig, load, with_side_inputs
 
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
-    vcfg = VSFormerConfig(variant=cfg.variant, side_inputs=tuple(cfg.side_inputs), point_scale=cfg.point_scale)
+    start = load(cfg.init) if cfg.init else None  # built on the meta device: draws no random numbers
+    if cfg.side_inputs is not None:
+        names = tuple(cfg.side_inputs)
+    else:
+        names = start.config.side_inputs if start is not None else ()
+    vcfg = VSFormerConfig(variant=cfg.variant, side_inputs=names, point_scale=cfg.point_scale)
     net = VSFormer(vcfg).to(device)
-    if cfg.init:
-        start = with_side_inputs(load(cfg.init), vcfg.side_inputs)
+    if start is not None:
+        start = with_side_inputs(start, vcfg.side_inputs)
         # Another point_scale has the same parameters: fine-tuning moves them to the new frame.
         if dataclasses.replace(start.config, point_scale=vcfg.point_scale) != vcfg:
             raise InputError(f"--init {cfg.init}: its config {start.config} does not match the run's {vcfg}")

@@ -1,7 +1,7 @@
 """``python -m weights_tools``: convert, inspect and verify VSFormer weights.
 
     convert OFFICIAL.pth OUT.safetensors [--variant default|light]
-    half IN.safetensors OUT.safetensors   (float16 storage of the parameters: half the bytes)
+    half IN.safetensors OUT.safetensors [--keep-float32 PREFIXES]   (float16 storage of the parameters)
     inspect FILE                       (.safetensors or official .pth)
     verify CHECKPOINT REFERENCE.npz [--variant default|light] [--device cpu|cuda] [--reference-path]
 
@@ -29,11 +29,14 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
 
 def _cmd_half(args: argparse.Namespace) -> int:
-    from .convert import half_file
+    from .convert import FLOAT32_PREFIXES, half_file
 
-    half_file(args.src, args.dst)
+    keep = FLOAT32_PREFIXES if args.keep_float32 is None else tuple(
+        p.strip() for p in args.keep_float32.split(",") if p.strip())
+    half_file(args.src, args.dst, keep_float32=keep)
     before, after = Path(args.src).stat().st_size, Path(args.dst).stat().st_size
-    print(f"wrote {args.dst}: {after:,} bytes ({after / before:.0%} of {before:,}), parameters as float16")
+    print(f"wrote {args.dst}: {after:,} bytes ({after / before:.0%} of {before:,}), parameters as float16"
+          + (f" except under {', '.join(keep)}" if keep else ""))
     return 0
 
 
@@ -99,6 +102,9 @@ def main(argv: list[str] | None = None) -> int:
     h = sub.add_parser("half", help="vsmatch .safetensors -> the same with float16 parameters (half the size)")
     h.add_argument("src")
     h.add_argument("dst")
+    h.add_argument("--keep-float32", default=None, metavar="PREFIXES",
+                   help="comma-separated parameter-name prefixes kept float32 (default: the first "
+                        "stage, weights_tools.convert.FLOAT32_PREFIXES; '' halves every parameter)")
     h.set_defaults(fn=_cmd_half)
     i = sub.add_parser("inspect", help="variant, parameter count and metadata of a weights file")
     i.add_argument("file")

@@ -45,13 +45,21 @@ def convert_file(src: str | Path, dst: str | Path, variant: str | None = None) -
     return meta
 
 
-def half_file(src: str | Path, dst: str | Path) -> dict[str, str]:
+# The first stage (the embedding that reads the raw coordinates and side inputs, and the four
+# blocks after it) stays float32 by default: rounding it alone moved the kept set about as much
+# as rounding everything (docs/training.md has the measurement), at 6 % of the parameters.
+FLOAT32_PREFIXES = ("embed.", "encoder1.")
+
+
+def half_file(src: str | Path, dst: str | Path,
+              keep_float32: tuple[str, ...] = FLOAT32_PREFIXES) -> dict[str, str]:
     """A vsmatch safetensors file with its float32 parameters stored as float16: half the bytes
     (what a repository with a size budget can afford to commit). BatchNorm's running statistics
     stay float32: some running means are ~1e-8, below float16's smallest normal value. The
     loader casts every tensor back to float32, so inference runs in float32 on the rounded
     weights (error at most 2**-11 of a value above 6.1e-5, float16's smallest normal number,
-    and under 3e-8 below it). Written atomically; returns the metadata written."""
+    and under 3e-8 below it). Parameters whose names start with one of ``keep_float32`` stay
+    float32 too. Written atomically; returns the metadata written."""
     import torch
     from safetensors.torch import save
 
@@ -62,17 +70,24 @@ def half_file(src: str | Path, dst: str | Path) -> dict[str, str]:
     src, dst = Path(src), Path(dst)
     if not src.is_file():
         raise WeightsError(f"weights file not found: {src}")
+    from vsmatch.train import SNAPSHOT_FORMAT
+
     tensors, meta = read_safetensors(src)
-    if meta.get("format") != "vsmatch.vsformer":
-        raise WeightsError(f"{src} is not a vsmatch safetensors file (no format: vsmatch.vsformer metadata)")
+    # A training snapshot stays one (its step and config kept): halved, it is still a
+    # resume point for ``vsmatch train --resume-from`` as well as a weights file.
+    if meta.get("format") not in ("vsmatch.vsformer", SNAPSHOT_FORMAT):
+        raise WeightsError(f"{src} is not a vsmatch weights file or training snapshot (format metadata: {meta.get('format')!r})")
     build_from_state_dict(tensors, config_from_metadata(meta, src), src)  # refuses a file that does not fit
-    halved = {k for k, v in tensors.items() if v.dtype == torch.float32 and not _is_buffer(k)}
+    halved = {k for k, v in tensors.items()
+              if v.dtype == torch.float32 and not _is_buffer(k) and not k.startswith(tuple(keep_float32))}
     for k in halved:
         peak = float(tensors[k].abs().max())
         if peak > torch.finfo(torch.float16).max:
             raise WeightsError(f"{src}: {k} has values beyond float16's range ({peak:.3g})")
     half = {k: (v.half() if k in halved else v).contiguous() for k, v in tensors.items()}
-    meta = dict(meta, stored_dtype="float16 (parameters; BatchNorm buffers float32)",
+    kept = ", ".join(keep_float32)
+    meta = dict(meta, stored_dtype="float16 (parameters; BatchNorm buffers float32"
+                + (f"; parameters under {kept} float32)" if kept else ")"),
                 halved_from_sha256=file_sha256(src))
     dst.parent.mkdir(parents=True, exist_ok=True)
     write_bytes_atomic(dst, save(half, metadata=meta))
