@@ -40,6 +40,11 @@ def main() -> None:
     """vsmatch: relative pose of two calibrated views (SIFT -> VSFormer -> E -> R, t)."""
 
 
+def _names(text: str) -> list[str]:
+    """A comma-separated option as its non-empty, stripped names ('' gives [])."""
+    return [n.strip() for n in text.split(",") if n.strip()]
+
+
 def _write_json(path: Path, obj: dict) -> None:
     from vsmatch.files import write_bytes_atomic
 
@@ -456,11 +461,11 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
         essential_warmup=essential_warmup, val_every=val_every, val_pairs=val_pairs,
         save_every=save_every, seed=seed, device=device, max_minutes=max_minutes,
         threads=threads, variant=variant, image_root=image_root,
-        side_inputs=None if side_inputs is None else [n.strip() for n in side_inputs.split(",") if n.strip()],
+        side_inputs=None if side_inputs is None else _names(side_inputs),
         init=init_weights,
         select=select, lr_warmup=lr_warmup, essential_weight=essential_weight,
         lr_schedule=lr_schedule, label_px=label_px, virtual_points=virtual_points,
-        augment=[n.strip() for n in augment.split(",") if n.strip()], point_scale=point_scale,
+        augment=_names(augment), point_scale=point_scale,
     )
     summary = train(cfg, resume=resume, console=Console(stderr=True),
                     resume_from=None if resume_from is None else str(resume_from))

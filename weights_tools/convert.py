@@ -66,12 +66,11 @@ def half_file(src: str | Path, dst: str | Path,
     from vsmatch.errors import WeightsError
     from vsmatch.files import write_bytes_atomic
     from vsmatch.model.vsformer import build_from_state_dict, config_from_metadata, read_safetensors
+    from vsmatch.train import SNAPSHOT_FORMAT
 
     src, dst = Path(src), Path(dst)
     if not src.is_file():
         raise WeightsError(f"weights file not found: {src}")
-    from vsmatch.train import SNAPSHOT_FORMAT
-
     tensors, meta = read_safetensors(src)
     # A training snapshot stays one (its step and config kept): halved, it is still a
     # resume point for ``vsmatch train --resume-from`` as well as a weights file.
