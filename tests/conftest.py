@@ -99,5 +99,4 @@ def network_input(folder: Path, index: int, side_inputs: tuple[str, ...] = ()):
 def prune(pruner, x: np.ndarray, img0: np.ndarray, img1: np.ndarray):
     """``pruner`` on one pair from :func:`network_input` (batch dimension dropped; the side
     columns passed as ``side`` when the pruner's weights take them)."""
-    k = len(pruner.side_inputs)
-    return pruner(x[0, :, :4], img0[0], img1[0], side=x[0, :, 4:] if k else None)
+    return pruner(x[0, :, :4], img0[0], img1[0], side=x[0, :, 4:] if pruner.side_inputs else None)

@@ -175,8 +175,9 @@ def test_half_rounds_each_parameter_to_float16_and_keeps_the_buffers(tmp_path):
     src = save_weights(VSFormer(VSFormerConfig(side_inputs=("ratio", "mutual"))), tmp_path / "float32.safetensors")
     full = load(src)
     buffers = ("running_mean", "running_var", "num_batches_tracked")
+    outs = {}
     for keep, first_stage in ((None, ("embed.", "encoder1.")), ("", ())):
-        out = tmp_path / f"half{len(first_stage)}.safetensors"
+        out = outs[keep] = tmp_path / f"half-{'default' if keep is None else 'all'}.safetensors"
         r = run_tool("half", src, out, *(() if keep is None else ("--keep-float32", keep)))
         assert r.returncode == 0, r.stderr
         with safe_open(str(out), framework="pt") as fh:
@@ -194,8 +195,8 @@ def test_half_rounds_each_parameter_to_float16_and_keeps_the_buffers(tmp_path):
             want = a.half().float() if not k.endswith(buffers) and not k.startswith(first_stage) else a
             assert torch.equal(b, want), k
         assert any(not torch.equal(a, b) for a, b in zip(full.state_dict().values(), half.state_dict().values()))
-    assert 0.45 < (tmp_path / "half0.safetensors").stat().st_size / src.stat().st_size < 0.55
-    assert (tmp_path / "half0.safetensors").stat().st_size < (tmp_path / "half2.safetensors").stat().st_size
+    size = {keep: out.stat().st_size for keep, out in outs.items()}
+    assert 0.45 < size[""] / src.stat().st_size < 0.55 and size[""] < size[None]
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"not a safetensors file")
     r = run_tool("half", bad, tmp_path / "x.safetensors")
