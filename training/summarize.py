@@ -6,8 +6,9 @@ Each DIR holds one report per source (NAME.json, as ``training/eval_heldout.sh``
 Methods are taken from every DIR (a classic run and a network run on the same matches merge
 into one table); a method's row per source: AUC@5 / AUC@10 / AUC@20 in %, then the mean AUC@5
 over the held-out sources (strecha, kitti, middlebury_dino; strecha_full is shown beside it,
-not in the mean: it is the same scene as strecha entry-P10) and the median s/pair of the
-method after matching, averaged over the sources.
+not in the mean: it is the same scene as strecha entry-P10; any other report in a DIR, e.g.
+a scene from training/external_scenes.py, is shown after them, not in the mean either) and the
+median s/pair of the method after matching, averaged over the sources.
 
 ``--paired A,B`` adds how sure "B beats A" is, on the same pairs: the difference of the mean
 AUC@5 over the held-out sources (and on strecha_full alone) with its 95 % paired bootstrap
@@ -21,6 +22,7 @@ of them has, so one lucky seed cannot carry the claim.
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -30,6 +32,13 @@ HELD_OUT = ("strecha", "kitti", "middlebury_dino")
 EXTRA = ("strecha_full",)
 
 
+def ordered(names) -> list[str]:
+    """Report names in table order: the held-out sources, strecha_full, then any other scene
+    (alphabetically)."""
+    known = HELD_OUT + EXTRA
+    return sorted(set(names), key=lambda s: (known.index(s) if s in known else len(known), s))
+
+
 def collect(dirs: list[Path], errors: dict | None = None) -> tuple[dict[str, dict[str, dict]], dict[str, int]]:
     """{method: {source: summary}} and {source: pairs} from the reports in ``dirs``; a method
     found for one source in several folders (the same method, other weights) gets the folder
@@ -37,28 +46,24 @@ def collect(dirs: list[Path], errors: dict | None = None) -> tuple[dict[str, dic
     pose error}}} (max of the rotation and translation errors, failures inf)."""
     table: dict[str, dict[str, dict]] = {}
     pairs: dict[str, int] = {}
+    # Each report read once (they reach megabytes): folder by folder, sources in table order.
+    reports = {(d, src): load_report(d / f"{src}.json") for d in dirs
+               for src in ordered(f.stem for f in d.glob("*.json") if f.stem != "summary")}
     seen: dict[tuple[str, str], set[Path]] = {}
-    for d in dirs:
-        for f in d.glob("*.json"):
-            if f.stem in HELD_OUT + EXTRA:
-                for m in load_report(f)["methods"]:
-                    seen.setdefault((m, f.stem), set()).add(d)
+    for (d, src), rep in reports.items():
+        for m in rep["methods"]:
+            seen.setdefault((m, src), set()).add(d)
     repeated = {m for (m, _), ds in seen.items() if len(ds) > 1}
-    for d in dirs:
-        for src in HELD_OUT + EXTRA:
-            f = d / f"{src}.json"
-            if not f.is_file():
-                continue
-            rep = load_report(f)
-            pairs[src] = rep["num_pairs"]
-            for m, s in rep["methods"].items():
-                name = f"{m} ({d.name})" if m in repeated else m
-                table.setdefault(name, {})[src] = s
-                if errors is not None:
-                    errors.setdefault(name, {})[src] = {
-                        (p["name0"], p["name1"]): float(pose_errors([p["methods"][m]["err_R"]],
-                                                                    [p["methods"][m]["err_t"]])[0])
-                        for p in rep["pairs"] if m in p.get("methods", {})}
+    for (d, src), rep in reports.items():
+        pairs[src] = rep["num_pairs"]
+        for m, s in rep["methods"].items():
+            name = f"{m} ({d.name})" if m in repeated else m
+            table.setdefault(name, {})[src] = s
+            if errors is not None:
+                errors.setdefault(name, {})[src] = {
+                    (p["name0"], p["name1"]): float(pose_errors([p["methods"][m]["err_R"]],
+                                                                [p["methods"][m]["err_t"]])[0])
+                    for p in rep["pairs"] if m in p.get("methods", {})}
     return table, pairs
 
 
@@ -95,7 +100,7 @@ def main(argv: list[str]) -> int:
             if not a.startswith("--") and not (i and argv[i - 1] == "--paired")]
     errors: dict = {}
     table, pairs = collect(dirs, errors)
-    srcs = [s for s in HELD_OUT + EXTRA if s in pairs]
+    srcs = ordered(pairs)
     head = ["method"] + [f"{s} ({pairs[s]})" for s in srcs] + ["mean AUC@5 (held out)", "s/pair"]
     rows, summary = [], {}
     for m, per in table.items():
@@ -106,7 +111,7 @@ def main(argv: list[str]) -> int:
         times = [per[s]["time_per_pair"] for s in srcs if s in per and per[s].get("time_per_pair") is not None]
         t = sum(times) / len(times) if times else float("nan")
         label = f"`{m}`" if " (" not in m else f"`{m.split(' (')[0]}` ({m.split(' (', 1)[1]}"
-        rows.append([label] + cells + [f"{100 * mean:.1f}", f"{t:.3f}"])
+        rows.append([label] + cells + ["—" if math.isnan(mean) else f"{100 * mean:.1f}", f"{t:.3f}"])
         summary[m] = {"per_source": {s: per[s] for s in srcs if s in per}, "mean_auc5": mean, "s_per_pair": t}
     if markdown:
         print("| " + " | ".join(head) + " |")
@@ -124,7 +129,8 @@ def main(argv: list[str]) -> int:
         require_methods(errors, a, *bs)
         b, b_json = (bs[0], bs[0]) if len(bs) == 1 else (f"mean of {len(bs)} runs of {bs[0].split(' (')[0]}", bs)
         # Each held-out source alone too: a leave-one-source-out run is about one source.
-        for label, srcs in (("held-out mean", HELD_OUT), *((h, (h,)) for h in HELD_OUT), ("strecha_full", EXTRA)):
+        others = tuple(s for s in srcs if s not in HELD_OUT)  # strecha_full, then any other scene
+        for label, srcs in (("held-out mean", HELD_OUT), *((h, (h,)) for h in HELD_OUT + others)):
             # Only where both methods have the source (a leave-one-out run has one source).
             if all(s in errors[m] for s in srcs for m in (a, *bs)):
                 d = paired(errors, a, bs, srcs)
