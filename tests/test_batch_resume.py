@@ -52,6 +52,8 @@ def results(out: Path) -> dict[str, dict]:
     """Every result file's content, volatile keys left out."""
     got: dict[str, dict] = {}
     for f in sorted((out / "pairs").iterdir()):
+        if f.name.startswith(".") and f.suffix == ".tmp":  # a killed writer's (next run removes it)
+            continue
         if f.suffix == ".npz":
             with np.load(f) as z:
                 got[f.name] = {k: z[k] for k in z.files if k not in VOLATILE}
