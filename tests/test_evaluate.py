@@ -239,7 +239,7 @@ def test_classic_methods_on_real_pairs_and_workers_agree(shared_data: Path) -> N
     """Two KITTI pairs end to end: sane numbers, and 2 worker processes give the same records."""
     root = shared_data / "kitti"
     pairs = read_pairs(root / "pairs_gt.txt")[:2]
-    settings = EvalSettings(methods=list(DEFAULT_METHODS))
+    settings = EvalSettings(methods=[m for m in DEFAULT_METHODS if not m.startswith("vsformer")])
     recs = run_eval(pairs, root, settings, workers=1, progress=False)
     for r in recs:
         assert r["num_matches"] > 500 and r["gt_inliers"] > 100

@@ -1,4 +1,4 @@
-"""vsmatch: relative pose of two calibrated views (SIFT -> VSFormer -> E -> R, t).
+"""vsmatch: relative pose (R, t) of two photos (SIFT -> VSFormer -> E -> R, t).
 
 OpenCV-shaped API::
 
@@ -48,6 +48,7 @@ MAGSAC = "magsac"
 ACCURATE = "accurate"
 POSELIB = "poselib"
 RATIO_MAGSAC = "ratio+magsac"
+RATIO_POSELIB = "ratio+poselib"
 VSFORMER = "vsformer"
 VSFORMER_RANSAC = "vsformer+ransac"
 VSFORMER_MAGSAC = "vsformer+magsac"
@@ -131,7 +132,7 @@ def recoverPose(  # noqa: N802 - OpenCV's name
 
 __all__ = [
     "ACCURATE", "Camera", "DEFAULT_METHOD", "MAGSAC", "METHODS", "POSELIB", "PoseResult",
-    "RANSAC", "RATIO_MAGSAC", "TwoViewEstimator", "VSFORMER", "VSFORMER_ACCURATE",
+    "RANSAC", "RATIO_MAGSAC", "RATIO_POSELIB", "TwoViewEstimator", "VSFORMER", "VSFORMER_ACCURATE",
     "VSFORMER_MAGSAC", "VSFORMER_POSELIB", "VSFORMER_RANSAC", "VsmatchError", "as_camera",
     "estimate_from_matches", "estimate_pose", "findEssentialMat", "load_cameras", "recoverPose",
 ]

@@ -15,15 +15,22 @@ import click
 import numpy as np
 
 from vsmatch import __version__
-from vsmatch.errors import InputError, VsmatchError
+from vsmatch.errors import ImageError, InputError, Interrupted, VsmatchError, WeightsError
 
 
 class VsmatchGroup(click.Group):
-    """click group that reports VsmatchError as one line and exits with its code."""
+    """click group that reports VsmatchError as one line and exits with its code.
+
+    Ctrl-C (KeyboardInterrupt) is one line too, with the conventional exit code 130 (128 +
+    SIGINT) instead of click's bare "Aborted!" and 1; batch says how to resume.
+    """
 
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
+        except KeyboardInterrupt:
+            click.echo("error: interrupted", err=True)
+            ctx.exit(Interrupted.exit_code)
         except Exception as exc:  # noqa: BLE001 - errors.as_known decides what is expected
             from vsmatch.errors import as_known, one_line
 
@@ -37,7 +44,12 @@ class VsmatchGroup(click.Group):
 @click.group(cls=VsmatchGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(version=__version__, prog_name="vsmatch", message="%(prog)s %(version)s")
 def main() -> None:
-    """vsmatch: relative pose of two calibrated views (SIFT -> VSFormer -> E -> R, t)."""
+    """vsmatch: relative pose (R, t) of two photos: SIFT -> VSFormer -> E -> R, t.
+
+    The intrinsics K come from a file (--K), else EXIF, else the focal length is estimated from
+    the pair. Exit codes: 0 ok, 2 bad option or input file, 3 no pose, 4 some batch pairs
+    failed, 130 interrupted (Ctrl-C), 1 other expected failures.
+    """
 
 
 def _names(text: str) -> list[str]:
@@ -74,6 +86,70 @@ def network_options(command):
     )):
         command = option(command)
     return command
+
+
+# = pipeline.DEFAULT_METHOD (a test pins it), spelled out to keep the CLI import light
+_DEFAULT_METHOD_NAME = "vsformer+poselib"
+
+
+def _check_method(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
+    """--method: an unknown name is a bad option (one line, exit 2), found while the options are
+    parsed, before anything loads."""
+    if value is not None:
+        from vsmatch.pipeline import parse_method
+
+        parse_method(value)  # InputError
+    return value
+
+
+def method_option(command):
+    """--method: the estimator (pair, batch, reconstruct)."""
+    return click.option(
+        "--method", default=None, callback=_check_method,
+        help=f"Estimator (default: {_DEFAULT_METHOD_NAME}). One of: ransac, magsac, accurate, "
+             "poselib, ratio+X, vsformer, vsformer+X (X one of the first four).")(command)
+
+
+def ransac_options(command):
+    """--prob and --max-iters: OpenCV's RANSAC settings (pair, batch)."""
+    for option in reversed((
+        click.option("--prob", default=0.999, show_default=True, type=float,
+                     help="Confidence of OpenCV's RANSAC/USAC (cv2.findEssentialMat's prob); "
+                          "PoseLib does not use it."),
+        click.option("--max-iters", default=10000, show_default=True, type=int,
+                     help="Iteration limit of OpenCV's RANSAC/USAC (cv2.findEssentialMat's "
+                          "maxIters); PoseLib does not use it."),
+    )):
+        command = option(command)
+    return command
+
+
+def check_network_files(method: str | None, weights: str, backend: str, onnx_file: Path | None,
+                        precision: str = "auto", device: str = "cpu") -> None:
+    """The network's files and settings, checked before torch or the model loads (a missing
+    --weights file otherwise took seconds to report). method None is the default method."""
+    if method is not None and not method.strip().lower().startswith("vsformer"):
+        return  # classic and ratio methods load no network
+    if precision == "bf16" and device != "cpu":
+        raise InputError("--precision bf16 is implemented for the CPU only")
+    if backend == "torch":
+        if weights != "default" and not Path(weights).is_file():
+            raise WeightsError(f"weights file not found: {weights}")
+        return
+    if precision == "bf16":
+        raise InputError("--precision bf16 is for the torch backend; the ONNX graph runs in float32")
+    path = onnx_file if onnx_file is not None else (weights if str(weights).endswith(".onnx") else None)
+    if path is None:
+        raise WeightsError("the onnx backend needs an ONNX file: pass --onnx FILE")
+    if not Path(path).is_file():
+        raise WeightsError(f"ONNX file not found: {path}")
+
+
+def check_image_files(*paths: Path) -> None:
+    """Missing images, reported before anything heavy loads (same words as features.load_image)."""
+    for p in paths:
+        if not p.exists():
+            raise ImageError(f"image not found: {p}")
 
 
 def precision_option(command):
@@ -129,13 +205,10 @@ def load_pose_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
               help="Intrinsics of image 2 when they differ (alone: image 1 from EXIF/the pair).")
 @click.option("--no-exif", is_flag=True,
               help="Without --K: ignore EXIF and estimate the focal length from the pair.")
-@click.option("--method", default=None,
-              help="Estimator (default: the pipeline's DEFAULT_METHOD). One of: "
-                   "ransac, magsac, accurate, poselib, ratio+X, vsformer, vsformer+X.")
+@method_option
 @click.option("--threshold", default=1.0, show_default=True, type=float,
               help="Inlier threshold in pixels (as OpenCV means it).")
-@click.option("--prob", default=0.999, show_default=True, type=float)
-@click.option("--max-iters", default=10000, show_default=True, type=int)
+@ransac_options
 @network_options
 @click.option("--gt", "gt_file", type=click.Path(path_type=Path), default=None,
               help="Ground-truth pose (4x4 T_0to1 or 3x4 R|t) to print the errors against.")
@@ -149,23 +222,27 @@ def load_pose_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 @click.option("--viz-outliers", is_flag=True, help="Also draw the outliers (faint red) in --viz.")
 @max_size_option
 @precision_option
-@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
+@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors (no warnings, no tables).")
 def pair(img1: Path, img2: Path, k_file: Path, k2_file: Path | None, method: str | None,
          threshold: float, prob: float, max_iters: int, weights: str, backend: str,
          onnx_file: Path | None, device: str, gt_file: Path | None, json_out: Path | None,
          npz_out: Path | None, viz_out: Path | None, viz_outliers: bool, max_size: int,
          quiet: bool, no_exif: bool = False, precision: str = "auto") -> None:
     """Relative pose of IMG2 with respect to IMG1 (x2 = R x1 + t, |t| = 1)."""
+    # Everything that can be checked without reading images or loading the network first.
+    if threshold <= 0:
+        raise InputError(f"--threshold must be positive, got {threshold}")
+    check_image_files(img1, img2)
+    for out in (json_out, npz_out, viz_out):
+        if out is not None and not out.parent.is_dir():
+            raise InputError(f"output folder does not exist: {out.parent}")
+    check_network_files(method, weights, backend, onnx_file, precision, device)
+
     from vsmatch.camera import load_camera, load_cameras
     from vsmatch.geometry import rotation_error_deg, translation_error_deg
     from vsmatch.pipeline import DEFAULT_METHOD, TwoViewEstimator
 
     method = method or DEFAULT_METHOD
-    if threshold <= 0:
-        raise InputError(f"--threshold must be positive, got {threshold}")
-    for out in (json_out, npz_out, viz_out):
-        if out is not None and not out.parent.is_dir():
-            raise InputError(f"output folder does not exist: {out.parent}")
     if k_file is not None:
         cam0, cam1 = load_cameras(k_file, k2_file)
     else:  # None: from EXIF or the pair (pipeline.estimate_with_guesses)
@@ -176,7 +253,7 @@ def pair(img1: Path, img2: Path, k_file: Path, k2_file: Path | None, method: str
                            onnx=str(onnx_file) if onnx_file else None, max_size=max_size,
                            precision=precision)
     res = est.estimate(img1, img2, cam0, cam1, use_exif=not no_exif)
-    for warning in res.warnings:
+    for warning in [] if quiet else res.warnings:
         click.echo(f"warning: {warning}", err=True)
 
     errors = None
@@ -244,7 +321,7 @@ def _print_result(res, errors: dict | None) -> None:
 @click.argument("pairs_file", type=click.Path(path_type=Path))
 @click.option("--root", required=True, type=click.Path(path_type=Path),
               help="Folder the image names in PAIRS_FILE are relative to.")
-@click.option("--methods", default="ransac,magsac,poselib,ratio+magsac", show_default=True,
+@click.option("--methods", default="ransac,magsac,poselib,ratio+magsac,vsformer+poselib", show_default=True,
               # = ",".join(evaluate.DEFAULT_METHODS), spelled out to keep the CLI import light
               help="Comma-separated methods, all run on the same NN matches "
                    "(also vsformer, vsformer+ransac, vsformer+poselib, ...).")
@@ -284,6 +361,8 @@ def eval_cmd(pairs_file: Path, root: Path, methods: str, weights: str, backend: 
     from vsmatch import evaluate as ev
 
     method_list = ev.parse_methods(methods)
+    if any(m.startswith("vsformer") for m in method_list):
+        check_network_files(None, weights, backend, onnx_file, precision, device)
     # Progress on stderr, the table on stdout; a log file gets the full-width table.
     err_console = Console(stderr=True)
     report = ev.evaluate_file(
@@ -403,7 +482,7 @@ def dataset_build_shared(data_root: Path, out_dir: Path, cache_dir: Path | None,
 @click.option("--num-points", default=None, type=int, help="Subsample each pair to at most N.")
 @click.option("--lr", default=None, type=float, help="Default: 1e-3 * global batch / 32 (official).")
 @click.option("--essential-warmup", default=None, type=int,
-              help="Real steps before the essential loss is on (default: 20%% of --steps).")
+              help="Real steps before the essential loss is on (default: 20% of --steps).")
 @click.option("--essential-weight", default=0.5, show_default=True, type=float,
               help="Weight of the essential loss (official 0.5).")
 @click.option("--label-px", default=None, type=click.FloatRange(min=0, min_open=True),
@@ -472,6 +551,12 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
     click.echo(json.dumps(summary))
 
 
+def _interrupted(out_dir: Path) -> Interrupted:
+    """Ctrl-C in a resumable command: every finished pair is on disk, the rerun skips it."""
+    return Interrupted(f"interrupted; the finished pairs are kept in {out_dir}: run the same "
+                       "command again to resume")
+
+
 @main.command("batch")
 @click.argument("source", type=click.Path(path_type=Path))
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path),
@@ -488,11 +573,10 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
                    "COLMAP cameras.txt (with images.txt beside it when it has several cameras).")
 @click.option("--pairing", default="sequential:1", show_default=True,
               help="For a folder: sequential:W (each image with the next W) or exhaustive.")
-@click.option("--method", default=None, help="Estimator (default: the pipeline's DEFAULT_METHOD).")
+@method_option
 @click.option("--threshold", default=1.0, show_default=True, type=float,
               help="Inlier threshold in pixels.")
-@click.option("--prob", default=0.999, show_default=True, type=float)
-@click.option("--max-iters", default=10000, show_default=True, type=int)
+@ransac_options
 @network_options
 @click.option("--workers", default=1, show_default=True, type=int,
               help="Processes running pairs in parallel (each loads the model once).")
@@ -534,13 +618,17 @@ def batch_cmd(source: Path, out_dir: Path, pairs_file: Path | None, root: Path |
         raise InputError("--sfm-features is for the database: give --colmap DB too")
     if sfm_features is not None and sfm_features < 0:
         raise InputError(f"--sfm-features must be >= 0, got {sfm_features}")
+    check_network_files(method, weights, backend, onnx_file, precision, device)
     settings = BatchSettings(method=method or "", weights=weights, backend=backend, device=device,
                              onnx=str(onnx_file) if onnx_file else None, threshold=threshold,
                              prob=prob, max_iters=max_iters, max_size=max_size, precision=precision)
-    report = run_batch(source, out_dir, pairs_file=pairs_file, root=root, pairing=pairing,
-                       k_file=k_file, cameras=cameras, settings=settings, workers=workers,
-                       cache_dir=cache_dir, progress=not quiet, console=Console(stderr=True),
-                       dask=dask_address, dask_scheduler_file=dask_scheduler_file)
+    try:
+        report = run_batch(source, out_dir, pairs_file=pairs_file, root=root, pairing=pairing,
+                           k_file=k_file, cameras=cameras, settings=settings, workers=workers,
+                           cache_dir=cache_dir, progress=not quiet, console=Console(stderr=True),
+                           dask=dask_address, dask_scheduler_file=dask_scheduler_file)
+    except KeyboardInterrupt:
+        raise _interrupted(out_dir) from None
     if not quiet:
         out = Console()
         out.print(render_summary(report))
@@ -618,7 +706,7 @@ def export_onnx_cmd(weights: str, out_file: Path, opset: int, check_sizes: str, 
 @click.option("--pairing", default=None,
               help="exhaustive or sequential:W (default: exhaustive up to 40 images, else "
                    "sequential:10).")
-@click.option("--method", default=None, help="Estimator (default: the pipeline's DEFAULT_METHOD).")
+@method_option
 @click.option("--threshold", default=1.0, show_default=True, type=float,
               help="Inlier threshold in pixels.")
 @network_options
@@ -651,14 +739,18 @@ def reconstruct_cmd(images: Path, out_dir: Path, k_file: Path | None, cameras: P
     from vsmatch.batch import BatchSettings
     from vsmatch.colmap import SFM_FEATURES, reconstruct, render_report
 
+    check_network_files(method, weights, backend, onnx_file, precision, device)
     settings = BatchSettings(method=method or "", weights=weights, backend=backend, device=device,
                              onnx=str(onnx_file) if onnx_file else None, threshold=threshold,
                              max_size=max_size, precision=precision)
-    rep = reconstruct(images, out_dir, k_file=k_file, cameras=cameras, pairing=pairing,
-                      settings=settings, workers=workers, mapper=mapper, min_inliers=min_inliers,
-                      sfm_features=SFM_FEATURES if sfm_features is None else sfm_features,
-                      progress=not quiet,
-                      console=Console(stderr=True))
+    try:
+        rep = reconstruct(images, out_dir, k_file=k_file, cameras=cameras, pairing=pairing,
+                          settings=settings, workers=workers, mapper=mapper,
+                          min_inliers=min_inliers,
+                          sfm_features=SFM_FEATURES if sfm_features is None else sfm_features,
+                          progress=not quiet, console=Console(stderr=True))
+    except KeyboardInterrupt:
+        raise _interrupted(out_dir) from None
     if not quiet:
         out = Console()
         out.print(render_report(rep))

@@ -175,9 +175,9 @@ def median_or_inf(values: Iterable[float | None]) -> float:
 # cross process boundaries unchanged.
 
 
-# The classic methods the issue fixes for the table: NN matches + RANSAC / MAGSAC / PoseLib, and
-# the pipeline users already run (Lowe's ratio 0.8, then MAGSAC).
-DEFAULT_METHODS: tuple[str, ...] = ("ransac", "magsac", "poselib", "ratio+magsac")
+# The classic methods on NN matches (RANSAC / MAGSAC / PoseLib), Lowe's ratio 0.8 then MAGSAC,
+# and the default method (pipeline.DEFAULT_METHOD), so a bare `vsmatch eval` shows what users run.
+DEFAULT_METHODS: tuple[str, ...] = ("ransac", "magsac", "poselib", "ratio+magsac", "vsformer+poselib")
 REPORT_VERSION = 1
 
 

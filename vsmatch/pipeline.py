@@ -35,6 +35,7 @@ from vsmatch.camera import Camera, CameraLike, as_camera, normalize_points
 from vsmatch.errors import (
     DegenerateGeometryError,
     EstimationError,
+    InputError,
     IntrinsicsError,
     TooFewMatchesError,
     VsmatchError,
@@ -77,7 +78,7 @@ def parse_method(method: str) -> tuple[str, str | None]:
     'vsformer' -> ('vsformer', None); 'vsformer+poselib' -> ('vsformer', 'poselib')."""
     m = str(method).strip().lower()
     if m not in METHODS:
-        raise VsmatchError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+        raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     if m == "vsformer":
         return "vsformer", None
     if "+" in m:

@@ -13,7 +13,7 @@ from typing import Protocol
 
 import numpy as np
 
-from vsmatch.errors import VsmatchError, WeightsError
+from vsmatch.errors import InputError, VsmatchError, WeightsError
 
 BACKENDS = ("torch", "onnx")
 DEVICES = ("cpu", "cuda")
@@ -100,7 +100,7 @@ def get_pruner(backend: str = "torch", weights: str = "default", device: str = "
         cls = _load("vsmatch.runtime.torch_backend", "TorchPruner")
         return cls(weights=weights, device=device, precision=precision)
     if precision == "bf16":
-        raise VsmatchError("--precision bf16 is for the torch backend; the ONNX graph runs in float32")
+        raise InputError("--precision bf16 is for the torch backend; the ONNX graph runs in float32")
     path = onnx if onnx is not None else (weights if str(weights).endswith(".onnx") else None)
     if path is None:
         raise WeightsError("the onnx backend needs an ONNX file: pass --onnx FILE")

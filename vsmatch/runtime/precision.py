@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vsmatch.errors import VsmatchError
+from vsmatch.errors import InputError, VsmatchError
 
 __all__ = ["PRECISIONS", "MIN_KEPT_AGREEMENT", "MAX_AUC5_DROP", "CHECKS_FILE", "PrecisionChoice",
            "cpu_flags", "bf16_hardware", "weights_digest", "recorded_check", "resolve_precision",
@@ -146,7 +146,7 @@ def resolve_precision(requested: str = "auto", weights_file: str | Path | None =
         return PrecisionChoice("fp32", "requested")
     if device != "cpu":
         if requested == "bf16":
-            raise VsmatchError("--precision bf16 is implemented for the CPU only")
+            raise InputError("--precision bf16 is implemented for the CPU only")
         return PrecisionChoice("fp32", f"auto: float32 on {device}")
     if requested == "bf16":
         if not bf16_hardware(flags):  # measured 8x slower than fp32 on an AVX2-only EPYC
