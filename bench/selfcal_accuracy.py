@@ -22,7 +22,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from vsmatch.batch import BatchSettings, run_batch  # noqa: E402
-from vsmatch.data.pairs import read_pairs  # noqa: E402
+from vsmatch.pairs import read_pairs  # noqa: E402
 from vsmatch.evaluate import median_or_inf, pose_auc  # noqa: E402
 from vsmatch.geometry import pose_error_deg  # noqa: E402
 

@@ -25,14 +25,14 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from vsmatch.model import VSFormer  # noqa: E402
-from vsmatch.model.loss import LossConfig, MatchLoss  # noqa: E402
-from vsmatch.train import collate  # noqa: E402
+from vsmatch.training.loss import LossConfig, MatchLoss  # noqa: E402
+from vsmatch.training.train import collate  # noqa: E402
 
 
 def make_batch(batch: int, n: int, cache: str | None, seed: int) -> dict[str, torch.Tensor]:
     rng = np.random.default_rng(seed)
     if cache:
-        from vsmatch.data.cache import PairCache
+        from vsmatch.training.cache import PairCache
 
         c = PairCache.open(cache)
         items = [c[int(i)] for i in rng.choice(len(c), batch, replace=len(c) < batch)]

@@ -93,7 +93,7 @@ def test_network_method_with_two_workers(shared_data: Path, tmp_path: Path) -> N
     import torch
 
     from vsmatch.model import VSFormer, VSFormerConfig
-    from vsmatch.train import save_weights
+    from vsmatch.training.train import save_weights
 
     torch.manual_seed(0)
     weights = save_weights(VSFormer(VSFormerConfig.light()).eval(), tmp_path / "light.safetensors")

@@ -1,4 +1,4 @@
-"""Exact geometric augmentation (vsmatch.data.augment): the flipped pair keeps exact ground truth."""
+"""Exact geometric augmentation (vsmatch.training.augment): the flipped pair keeps exact ground truth."""
 from __future__ import annotations
 
 import cv2
@@ -7,11 +7,11 @@ import pytest
 from click.testing import CliRunner
 
 from vsmatch.cli import main
-from vsmatch.data.augment import augment_pair, check_augmentations, flip_signs
-from vsmatch.data.build import synth_one
-from vsmatch.data.cache import PairCache, epipolar_distance_np, essential_from_Rt, make_record, write_cache
+from vsmatch.training.augment import augment_pair, check_augmentations, flip_signs
+from vsmatch.training.build import synth_one
+from vsmatch.training.cache import PairCache, epipolar_distance_np, essential_from_Rt, make_record, write_cache
 from vsmatch.errors import InputError
-from vsmatch.train import TrainConfig, collate, train
+from vsmatch.training.train import TrainConfig, collate, train
 
 ALL_FLIPS = [np.array(s, float) for s in (
     [[-1, 1], [-1, 1]],     # mirror
@@ -97,7 +97,7 @@ def test_training_with_augmentation_keeps_the_batches_and_changes_the_inputs(ite
                 log_every=100)
     import csv
 
-    import vsmatch.train as train_module
+    import vsmatch.training.train as train_module
 
     seen: dict[str, list] = {"aug": [], "off": []}
     real_collate = train_module.collate

@@ -5,8 +5,8 @@ import h5py
 import numpy as np
 import pytest
 
-from vsmatch.data.build import build_real, filter_pairs
-from vsmatch.data.cache import (
+from vsmatch.training.build import build_real, filter_pairs
+from vsmatch.training.cache import (
     PairCache,
     epipolar_distance_np,
     essential_from_Rt,
@@ -14,9 +14,9 @@ from vsmatch.data.cache import (
     virtual_points,
     write_cache,
 )
-from vsmatch.data.official_dump import OfficialDump, is_official_dump
-from vsmatch.data.pairs import read_pairs
-from vsmatch.data.split import SHARED_SPLIT
+from vsmatch.training.official_dump import OfficialDump, is_official_dump
+from vsmatch.pairs import read_pairs
+from vsmatch.training.split import SHARED_SPLIT
 from vsmatch.errors import InputError
 
 
@@ -145,7 +145,7 @@ def test_official_dump_reader(tmp_path):
     np.testing.assert_array_equal(d[0]["K0"], K0)  # the items carry them (train --label-px)
     np.testing.assert_array_equal(d[0]["K1"], K1)
     # The trainer reads it as any other source.
-    from vsmatch.train import open_source
+    from vsmatch.training.train import open_source
 
     assert isinstance(open_source(str(tmp_path / "yfcc-sift-2000-train.hdf5"), str(tmp_path)), OfficialDump)
 

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from vsmatch.camera import Camera, denormalize_points, normalize_points
-from vsmatch.data.build import build_synth, synth_one
-from vsmatch.data.cache import PairCache, epipolar_distance_np
-from vsmatch.data.synth import (HARD_KINDS, _look_at, hard_scene, object_scene, random_scene, render,
+from vsmatch.training.build import build_synth, synth_one
+from vsmatch.training.cache import PairCache, epipolar_distance_np
+from vsmatch.training.synth import (HARD_KINDS, _look_at, hard_scene, object_scene, random_scene, render,
                                 synth_pair, true_correspondences)
 
 

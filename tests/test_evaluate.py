@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from vsmatch.camera import Camera
-from vsmatch.data.pairs import PairInfo, read_pairs
+from vsmatch.pairs import PairInfo, read_pairs
 from vsmatch.errors import InputError
 from vsmatch.evaluate import (
     DEFAULT_METHODS,

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import REPO_ROOT
 
-from vsmatch.data.pairs import read_pairs
+from vsmatch.pairs import read_pairs
 from vsmatch.geometry import rotation_error_deg
 
 spec = importlib.util.spec_from_file_location("external_scenes", REPO_ROOT / "training" / "external_scenes.py")

@@ -240,7 +240,7 @@ def test_feature_cache_lookup_computes_nothing(tmp_path: Path, example_pair: Pat
 
 
 def test_opencv_threads_is_restored() -> None:
-    from vsmatch.parallel import fixed_opencv_threads
+    from vsmatch.threads import fixed_opencv_threads
 
     before = cv2.getNumThreads()
     with pytest.raises(RuntimeError):

@@ -19,7 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from vsmatch.camera import Camera, load_camera_table, load_cameras
-from vsmatch.data.pairs import read_pairs
+from vsmatch.pairs import read_pairs
 from vsmatch.errors import VsmatchError
 from vsmatch.features import load_image
 from vsmatch.intrinsics import EXIF_FOCAL_RANGE, exif_intrinsics, jpeg_with_exif

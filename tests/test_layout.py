@@ -1,5 +1,7 @@
-"""The repository's layout contracts: the library never imports the tools package, the
-package ships only weights and their card, official checkpoints load without weights_tools."""
+"""The repository's layout contracts: the layers of vsmatch (inference core -> applications ->
+CLI, training in its own subpackage; docs/architecture.md), the library never imports the tools
+package, the package ships only weights and their card, official checkpoints load without
+weights_tools."""
 from __future__ import annotations
 
 import ast
@@ -10,6 +12,62 @@ import textwrap
 from conftest import REPO_ROOT
 
 FIXTURE = REPO_ROOT.parent / "shared" / "fixtures" / "official" / "official_format_random.pth"
+PACKAGE = REPO_ROOT / "vsmatch"
+
+
+def _module_name(path):
+    parts = list(path.relative_to(REPO_ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+MODULES = {_module_name(p): p for p in PACKAGE.rglob("*.py")}
+
+
+def _resolve(module, node):
+    """The absolute name an ``ImportFrom`` node names (relative imports resolved)."""
+    if node.level == 0:
+        return node.module
+    base = module.split(".")
+    if not MODULES[module].name == "__init__.py":
+        base = base[:-1]
+    base = base[:len(base) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def project_imports(module):
+    """Every vsmatch module that ``module`` imports, at the top or inside a function (an import
+    inside a function is still an arrow): ``from vsmatch.x import y`` counts as vsmatch.x.y
+    when that is a module, else as vsmatch.x."""
+    tree = ast.parse(MODULES[module].read_text(), str(MODULES[module]))
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = _resolve(module, node)
+            names = [f"{base}.{a.name}" if f"{base}.{a.name}" in MODULES else base for a in node.names]
+        else:
+            continue
+        found.update(n for n in names if n in MODULES and n != module)
+    return found
+
+
+GRAPH = {m: project_imports(m) for m in MODULES}
+
+
+def _within(module, prefixes):
+    return any(module == p or module.startswith(p + ".") for p in prefixes)
+
+
+#: The command-line layer and the commands that train (train, dataset, adapt) are the only
+#: modules outside vsmatch.training that may import it.
+TRAINING_USERS = ("vsmatch.cli", "vsmatch.adapt")
+
+
+def test_only_training_commands_reach_the_training_package():
+    offenders = sorted(f"{m} -> {t}" for m, targets in GRAPH.items() if not _within(m, ("vsmatch.training",))
+                       and not _within(m, TRAINING_USERS) for t in targets if _within(t, ("vsmatch.training",)))
+    assert not offenders, offenders
 
 
 def _imports(path):

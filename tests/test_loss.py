@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from vsmatch.errors import IntrinsicsError
-from vsmatch.model.loss import (
+from vsmatch.training.loss import (
     LossConfig,
     MatchLoss,
     classification_term,

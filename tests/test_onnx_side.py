@@ -17,7 +17,7 @@ from conftest import network_input, run_cli
 from vsmatch.errors import VsmatchError
 from vsmatch.model import VSFormer, VSFormerConfig, with_side_inputs
 from vsmatch.runtime.onnx_backend import OnnxPruner
-from vsmatch.train import save_weights
+from vsmatch.training.train import save_weights
 
 pytestmark = pytest.mark.slow
 

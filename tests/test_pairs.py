@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vsmatch.data.pairs import PairInfo, parse_pair_line, read_distortion_header, read_pairs
+from vsmatch.pairs import PairInfo, parse_pair_line, read_distortion_header, read_pairs
 from vsmatch.errors import InputError, VsmatchError
 
 K = "500 0 320 0 510 240 0 0 1"

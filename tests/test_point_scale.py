@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from vsmatch.data.cache import epipolar_distance_np, essential_from_Rt
+from vsmatch.training.cache import epipolar_distance_np, essential_from_Rt
 from vsmatch.model import VSFormer, VSFormerConfig, load
 from vsmatch.model.vsformer import extent_scale, unscale_essential
-from vsmatch.train import TrainConfig, save_weights, train
+from vsmatch.training.train import TrainConfig, save_weights, train
 
 
 def _pair(n: int = 256, seed: int = 0, spread: float = 0.1):
@@ -116,8 +116,8 @@ def test_point_scale_round_trips_through_weights_and_training(tmp_path):
     with pytest.raises(ValueError, match="point_scale"):
         VSFormerConfig(point_scale="image")
     assert dataclasses.replace(focal.config, point_scale="extent") == extent.config
-    from vsmatch.data.build import synth_one
-    from vsmatch.data.cache import make_record, write_cache
+    from vsmatch.training.build import synth_one
+    from vsmatch.training.cache import make_record, write_cache
 
     recs = []
     for i in range(2):
@@ -130,7 +130,7 @@ def test_point_scale_round_trips_through_weights_and_training(tmp_path):
                       essential_warmup=0, log_every=100, point_scale="extent", init="default"))
     assert load(out / "last.safetensors").config.point_scale == "extent"
     from vsmatch.errors import InputError
-    from vsmatch.train import Trainer
+    from vsmatch.training.train import Trainer
 
     with pytest.raises(InputError, match="unknown point scale 'image'"):
         Trainer(TrainConfig(data=[str(cache)], out=str(tmp_path / "bad"), point_scale="image"))

@@ -14,7 +14,7 @@ from vsmatch.model import VSFormer, VSFormerConfig, with_side_inputs
 from vsmatch.pipeline import TwoViewEstimator
 from vsmatch.runtime.torch_backend import TorchPruner
 from vsmatch.side import SIDE_INPUTS, side_array
-from vsmatch.train import collate, save_weights
+from vsmatch.training.train import collate, save_weights
 
 
 def _net(side=()):

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from vsmatch.data.build import synth_one
-from vsmatch.data.cache import PairCache, make_record, write_cache
+from vsmatch.training.build import synth_one
+from vsmatch.training.cache import PairCache, make_record, write_cache
 from vsmatch.errors import InputError, WeightsError
-from vsmatch.train import (DataStream, TrainConfig, collate, load_state, save_weights, solved_pose_error, train,
+from vsmatch.training.train import (DataStream, TrainConfig, collate, load_state, save_weights, solved_pose_error, train,
                            validate)
 
 REPO = Path(__file__).resolve().parent.parent
@@ -222,7 +222,7 @@ def test_cosine_schedule_and_essential_weight_in_a_run(tiny_cache, tmp_path):
     """--lr-schedule cosine: the lr of optimiser step s is lr * (1 + cos(pi s / steps)) / 2,
     a pure function of the step (so a resumed run follows the same curve);
     --essential-weight reaches the loss."""
-    from vsmatch.train import Trainer, scheduled_lr
+    from vsmatch.training.train import Trainer, scheduled_lr
 
     assert scheduled_lr(1e-3, 0, 4, "cosine") == pytest.approx(1e-3)
     assert scheduled_lr(1e-3, 2, 4, "cosine") == pytest.approx(5e-4)
@@ -242,8 +242,8 @@ def test_cosine_schedule_and_essential_weight_in_a_run(tiny_cache, tmp_path):
 def test_label_px_sets_each_pairs_threshold_from_its_focal_length(tiny_cache, tmp_path):
     """--label-px P: each pair's labels are d < (P / f)^2 (its own K), passed to the loss as th;
     a source without intrinsics is refused with a clear error, not a wrong threshold."""
-    from vsmatch.data.cache import PairCache
-    from vsmatch.model.loss import label_threshold
+    from vsmatch.training.cache import PairCache
+    from vsmatch.training.loss import label_threshold
 
     cache = PairCache.open(tiny_cache)
     items = [cache[0], cache[1]]
@@ -298,7 +298,7 @@ def test_e_diagnosis_reports_where_the_eight_point_weight_goes(tiny_cache, tmp_p
     every labelled match recovers the pose; the rest is well-formed for an untrained network."""
     import importlib.util
 
-    from vsmatch.data.cache import PairCache
+    from vsmatch.training.cache import PairCache
     from vsmatch.model import VSFormer
 
     rng = np.random.default_rng(4)
@@ -332,8 +332,8 @@ def test_e_diagnosis_reports_where_the_eight_point_weight_goes(tiny_cache, tmp_p
 def test_virtual_points_over_the_matches_box(tiny_cache, tmp_path):
     """--virtual-points matches: the essential loss's 400 points on a 20x20 grid over the box of
     the pair's correspondences, on its true geometry; the box (-1,-1,1,1) is the official grid."""
-    from vsmatch.data.cache import PairCache, epipolar_distance_np, matches_extent, virtual_points
-    from vsmatch.train import Trainer
+    from vsmatch.training.cache import PairCache, epipolar_distance_np, matches_extent, virtual_points
+    from vsmatch.training.train import Trainer
 
     it = PairCache.open(tiny_cache)[0]
     np.testing.assert_allclose(virtual_points(it["E"], (-1, -1, 1, 1)), virtual_points(it["E"]), atol=1e-6)

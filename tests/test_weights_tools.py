@@ -167,7 +167,7 @@ def test_half_rounds_each_parameter_to_float16_and_keeps_the_buffers(tmp_path):
     from safetensors import safe_open
 
     from vsmatch.model import VSFormer, VSFormerConfig
-    from vsmatch.train import save_weights
+    from vsmatch.training.train import save_weights
 
     # A float32 file of its own (the shipped weights may already be stored as float16), with
     # side inputs as the shipped configuration has them.

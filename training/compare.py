@@ -3,7 +3,7 @@
     python training/compare.py A.safetensors B.safetensors [C ...] [--val V1.h5,V2.h5,...]
                                [--errors-dir out/compare] [--resamples 2000]
 
-Every weights file is validated as ``vsmatch train`` does (``vsmatch.train.validation_errors``:
+Every weights file is validated as ``vsmatch train`` does (``vsmatch.training.train.validation_errors``:
 each pair at its full N; the network's E and PoseLib on the kept matches), its per-pair errors
 kept in ``--errors-dir`` (keyed by the file's SHA-256, so a rerun costs nothing). Then each file
 after the first is compared with the first on the same pairs: mean AUC@5 over the sources for
@@ -29,9 +29,9 @@ def errors_for(weights: Path, val: list[str], errors_dir: Path) -> dict:
     """{source: {"e_hat": [...], "kept_poselib": [...]}} for ``weights``, computed once."""
     import torch
 
-    from vsmatch.data.cache import PairCache
+    from vsmatch.training.cache import PairCache
     from vsmatch.model import load
-    from vsmatch.train import validation_errors
+    from vsmatch.training.train import validation_errors
 
     digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
     key = hashlib.sha256(("|".join(val)).encode()).hexdigest()[:8]

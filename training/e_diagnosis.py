@@ -26,13 +26,13 @@ import sys
 import numpy as np
 import torch
 
-from vsmatch.data.cache import PairCache
+from vsmatch.training.cache import PairCache
 from vsmatch.evaluate import pose_auc
 from vsmatch.geometry import pose_from_essential, weighted_eight_point
 from vsmatch.model import load
-from vsmatch.model.loss import label_threshold
+from vsmatch.training.loss import label_threshold
 from vsmatch.runtime.torch_backend import scores_from_output
-from vsmatch.train import collate, pose_from_kept, solved_pose_error
+from vsmatch.training.train import collate, pose_from_kept, solved_pose_error
 
 VAL = ("cache/strecha_val.h5", "cache/kitti_val.h5", "cache/middlebury_dino_val.h5")
 

@@ -1,6 +1,6 @@
 #!/bin/sh
 # Every folder of ../shared/data with the classic and the network methods on the same SIFT-2000
-# NN matches, then the held-out subsets (the validation side of vsmatch/data/split.py, the same
+# NN matches, then the held-out subsets (the validation side of vsmatch/training/split.py, the same
 # filters as eval_val.sh) summarised from the same per-pair records. Repository root:
 #   sh training/eval_full.sh [WEIGHTS] [OUTDIR] [WORKERS]
 # A folder whose OUTDIR/NAME.json exists is not run again (delete it to redo it).

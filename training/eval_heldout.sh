@@ -1,5 +1,5 @@
 #!/bin/sh
-# Held-out evaluation (the validation side of vsmatch/data/split.py: strecha entry-P10, KITTI
+# Held-out evaluation (the validation side of vsmatch/training/split.py: strecha entry-P10, KITTI
 # frames >= 34, dino views >= 0034) plus strecha_full (entry-P10 at 3072x2048), every method
 # on the same SIFT-2000 NN matches. Repository root:
 #   sh training/eval_heldout.sh [WEIGHTS] [OUTDIR] [METHODS] [MAX_SIZE]

@@ -3,7 +3,7 @@
     python training/tune_robust.py [--weights W] [--max-size 2048] [--json OUT.json]
 
 Runs the network once per held-out pair (strecha entry-P10, KITTI frames >= 34, dino views
->= 0034: the validation side of vsmatch/data/split.py) and then PoseLib's LO-RANSAC on several
+>= 0034: the validation side of vsmatch/training/split.py) and then PoseLib's LO-RANSAC on several
 choices of the matches it gets and of the pixel threshold, all on the same network output:
 
 * ``kept``: the N // 4 the network keeps after its last pruning (the default, in input order);
@@ -26,7 +26,7 @@ import numpy as np
 
 from vsmatch import robust
 from vsmatch.camera import Camera, normalize_points
-from vsmatch.data.pairs import read_pairs
+from vsmatch.pairs import read_pairs
 from vsmatch.errors import VsmatchError
 from vsmatch.evaluate import pose_auc
 from vsmatch.features import FeatureCache, match_nn

@@ -702,7 +702,7 @@ def load_camera_table(path: str | os.PathLike) -> CameraTable:
     if numeric_first:
         return CameraTable({}, load_camera(p), where)
     table = _parse_image_table(lines, where)
-    from vsmatch.data.pairs import read_distortion_header  # the header format lives there
+    from vsmatch.pairs import read_distortion_header  # the header format lives there
 
     dist = read_distortion_header(p)
     if dist is not None:

@@ -419,7 +419,7 @@ def dataset_build(pairs_file: Path, root: Path, out_file: Path, cameras: Path | 
                   include: str | None, exclude: str | None, cache_dir: Path | None,
                   max_size: int) -> None:
     """Turn a SuperGlue-format pairs file with ground truth into a training cache."""
-    from vsmatch.data.build import build_real
+    from vsmatch.training.build import build_real
 
     path, n, skipped = build_real(pairs_file, root, out_file, cameras, include, exclude,
                                   cache_dir, progress=_progress_printer(str(out_file)),
@@ -441,7 +441,7 @@ def dataset_build(pairs_file: Path, root: Path, out_file: Path, cameras: Path | 
                    "of both at 1280x960.")
 def dataset_synth(out_file: Path, num_pairs: int, seed: int, workers: int, style: str) -> None:
     """Render synthetic multi-plane pairs (exact ground truth) into a training cache."""
-    from vsmatch.data.build import build_synth
+    from vsmatch.training.build import build_synth
 
     path, n = build_synth(out_file, num_pairs, seed, workers, progress=_progress_printer(str(out_file)),
                           style=style)
@@ -454,9 +454,9 @@ def dataset_synth(out_file: Path, num_pairs: int, seed: int, workers: int, style
 @click.option("--cache-dir", type=click.Path(path_type=Path), default=None)
 @max_size_option
 def dataset_build_shared(data_root: Path, out_dir: Path, cache_dir: Path | None, max_size: int) -> None:
-    """Build the documented train/val split of ../shared/data (vsmatch/data/split.py)."""
-    from vsmatch.data.build import build_real
-    from vsmatch.data.split import SHARED_SPLIT
+    """Build the documented train/val split of ../shared/data (vsmatch/training/split.py)."""
+    from vsmatch.training.build import build_real
+    from vsmatch.training.split import SHARED_SPLIT
 
     for r in SHARED_SPLIT:
         src = data_root / r.source
@@ -532,7 +532,7 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
     """Train VSFormer (single process, or under torchrun for DDP)."""
     from rich.console import Console
 
-    from vsmatch.train import TrainConfig, train
+    from vsmatch.training.train import TrainConfig, train
 
     cfg = TrainConfig(
         data=[d for d in data.split(",") if d], val=[v for v in val.split(",") if v],

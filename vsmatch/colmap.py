@@ -664,7 +664,7 @@ def poses_from_pairs(pairs_file: str | Path, prefix: str = "") -> dict[str, Mode
     ``prefix`` (lines of other names are skipped). Relative poses of any two images are exact
     when the file's are consistent (``pose_cycle_error_deg`` checks that).
     """
-    from vsmatch.data.pairs import read_pairs
+    from vsmatch.pairs import read_pairs
 
     edges: dict[str, list[tuple[str, np.ndarray, Camera]]] = {}
     cams: dict[str, Camera] = {}
@@ -694,7 +694,7 @@ def poses_from_pairs(pairs_file: str | Path, prefix: str = "") -> dict[str, Mode
 def pose_cycle_error_deg(pairs_file: str | Path, poses: dict[str, ModelView],
                          prefix: str = "") -> float:
     """The largest rotation error (degrees) of the file's own pairs under ``poses``."""
-    from vsmatch.data.pairs import read_pairs
+    from vsmatch.pairs import read_pairs
     from vsmatch.geometry import rotation_error_deg
 
     worst = 0.0

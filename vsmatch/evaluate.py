@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from vsmatch.data.pairs import PairInfo, read_distortion_header, read_pairs
+from vsmatch.pairs import PairInfo, read_distortion_header, read_pairs
 from vsmatch.errors import InputError, as_known, one_line
 from vsmatch.features import DEFAULT_MAX_SIZE, check_max_size
 
@@ -530,7 +530,7 @@ def run_eval(
     with bar:
         task = bar.add_task("eval", total=len(pairs))
         if workers == 1:
-            from vsmatch.parallel import fixed_torch_threads
+            from vsmatch.threads import fixed_torch_threads
 
             if needs_network(settings.methods):
                 import torch  # noqa: F401 - imported now, so its threads are set below

@@ -81,37 +81,6 @@ def _set_threads(threads: int) -> None:
         sys.modules["torch"].set_num_threads(threads)
 
 
-@contextlib.contextmanager
-def fixed_torch_threads(threads: int) -> Iterator[None]:
-    """torch intra-op threads set to ``threads`` inside, restored after; a no-op while torch is
-    not imported (classic methods, the onnx backend).  The network's float32 reductions change
-    in the last digits with the thread count, enough to change a robust estimator's choice, so
-    batch and eval fix it to keep results independent of the number of workers."""
-    torch = sys.modules.get("torch")
-    if torch is None:
-        yield
-        return
-    restore = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(restore)
-
-
-@contextlib.contextmanager
-def fixed_opencv_threads(threads: int) -> Iterator[None]:
-    """OpenCV's (process-wide) thread count set to ``threads`` inside, restored after."""
-    import cv2
-
-    restore = cv2.getNumThreads()
-    cv2.setNumThreads(threads)
-    try:
-        yield
-    finally:
-        cv2.setNumThreads(restore)
-
-
 def _portable(exc: BaseException) -> BaseException:
     """An exception that survives pickling back to the parent with its message intact."""
     known = as_known(exc)

@@ -53,6 +53,7 @@ from vsmatch.features import (
 )
 from vsmatch.geometry import pose_from_essential
 from vsmatch.side import side_array
+from vsmatch.threads import fixed_opencv_threads
 
 # The method used when none is given (CLI, API, batch): the shipped weights' pruning, then
 # PoseLib's LO-RANSAC on the kept matches.  Held out (vsmatch/weights/MODEL_CARD.md) it had the
@@ -550,8 +551,6 @@ class TwoViewEstimator:
         done = [self.cache.lookup(img) if isinstance(img, (str, os.PathLike)) else None for img in imgs]
         todo = [i for i, item in enumerate(done) if item is None]
         if len(todo) == 2 and self.sift_side_by_side:
-            from vsmatch.parallel import fixed_opencv_threads  # (asyncio & co. only when used)
-
             t1: dict[str, float] = {}
             with fixed_opencv_threads(1), ThreadPoolExecutor(1) as pool:
                 later = pool.submit(self.features, img1, t1)

@@ -66,7 +66,7 @@ def half_file(src: str | Path, dst: str | Path,
     from vsmatch.errors import WeightsError
     from vsmatch.files import write_bytes_atomic
     from vsmatch.model.vsformer import build_from_state_dict, config_from_metadata, read_safetensors
-    from vsmatch.train import SNAPSHOT_FORMAT
+    from vsmatch.training.train import SNAPSHOT_FORMAT
 
     src, dst = Path(src), Path(dst)
     if not src.is_file():

@@ -121,7 +121,7 @@ def _folder_pairs(folder: Path, pairing: str) -> tuple[list[tuple[str, str]], di
 def _read_source(src: Path, pairs_file: str | Path | None, root: str | Path | None,
                  pairing: str) -> tuple[list[tuple[str, str]], list | None, Path, dict[str, Any]]:
     """(name pairs, PairInfo list of a pairs file or None, base folder, description)."""
-    from vsmatch.data.pairs import read_pairs
+    from vsmatch.pairs import read_pairs
 
     if src.is_dir():
         if root is not None:

@@ -123,7 +123,8 @@ def init_worker(cfg: WorkerConfig) -> BatchWorker:
 
 def run_task(item: tuple[str, Any]) -> tuple[str, Any]:
     """One task of either stage, on the calling worker's BatchWorker."""
-    from vsmatch.parallel import fixed_torch_threads, worker_state
+    from vsmatch.parallel import worker_state
+    from vsmatch.threads import fixed_torch_threads
 
     kind, arg = item
     worker = worker_state()

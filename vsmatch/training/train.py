@@ -5,11 +5,11 @@ Recipe (official unless stated, reference §1.3, §4, §5.5):
 * Adam, ``lr = 1e-3 * global_batch / 32`` (global batch = per-process batch x world size), no
   weight decay, no schedule, no clipping. Options beyond the official recipe: a cosine decay
   of the lr to 0 at the last step (``lr_schedule="cosine"``), another essential weight.
-* Loss: :class:`vsmatch.model.loss.MatchLoss` (classification 1.0 + essential 0.5); the essential
+* Loss: :class:`vsmatch.training.loss.MatchLoss` (classification 1.0 + essential 0.5); the essential
   term switches on after ``essential_warmup`` **real** optimiser steps (the official counter is
   buggy, see the loss module); default warm-up: 20 % of the planned steps.
 * Optional (``augment``; none by default, as the official trainer): exact mirror / 180° flips
-  of each training pair (:mod:`vsmatch.data.augment`), drawn from ``default_rng([seed, step,
+  of each training pair (:mod:`vsmatch.training.augment`), drawn from ``default_rng([seed, step,
   rank, 1])`` so that the batches and subsets stay those of the run without them.
 * Batches: each pair subsampled without replacement to the batch's minimum N (official
   ``collate_fn``), or to ``num_points`` when that is smaller (cheap steps on a CPU).
@@ -51,10 +51,10 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
-from vsmatch.data.augment import augment_pair, check_augmentations, flip_signs
-from vsmatch.data.cache import ConcatCache, PairCache
+from vsmatch.training.augment import augment_pair, check_augmentations, flip_signs
+from vsmatch.training.cache import ConcatCache, PairCache
 from vsmatch.errors import DegenerateGeometryError, InputError, VsmatchError
-from vsmatch.model.loss import LossConfig, MatchLoss, label_threshold
+from vsmatch.training.loss import LossConfig, MatchLoss, label_threshold
 from vsmatch.model.vsformer import POINT_SCALES
 
 __all__ = ["TrainConfig", "Trainer", "open_source", "DataStream", "collate", "train", "validate",
@@ -69,7 +69,7 @@ VAL_SELECT = ("e_hat", "kept_poselib")
 LR_SCHEDULES = ("constant", "cosine")
 # Where the essential loss's 20 x 20 virtual correspondences lie: the official grid over
 # [-1, 1)^2 in normalised units, or the same grid over the box of the pair's matches
-# (``vsmatch.data.cache.matches_extent``: +-0.09 on dino's narrow lens, +-0.56 x 0.36 on Strecha).
+# (``vsmatch.training.cache.matches_extent``: +-0.09 on dino's narrow lens, +-0.56 x 0.36 on Strecha).
 VIRTUAL_POINTS = ("official", "matches")
 LOG_FIELDS = ["step", "epoch", "wall_s", "ms_step", "lr", "n_points", "total", "cls",
               "cls0", "cls1", "cls2", "cls3", "cls4", "ess", "ess_on", "skipped"]
@@ -109,7 +109,7 @@ class TrainConfig:
     essential_weight: float = 0.5  # weight of the essential term (official 0.5)
     label_px: float | None = None  # None: the official label d < 1e-4; else d < (label_px / f)^2
     virtual_points: str = "official"  # VIRTUAL_POINTS: the essential loss's grid, official +-1 or over the matches
-    augment: list[str] = field(default_factory=list)  # vsmatch.data.augment names (default none: official)
+    augment: list[str] = field(default_factory=list)  # vsmatch.training.augment names (default none: official)
     point_scale: str = "focal"  # VSFormerConfig.point_scale of a new network: focal (official) or extent
 
     def resolved_lr(self, world: int) -> float:
@@ -138,7 +138,7 @@ def scheduled_lr(base: float, step: int, steps: int, schedule: str) -> float:
 
 def open_source(spec: str, image_root: str | None = None):
     """A training source from ``path`` (a vsmatch cache or an official VSFormer dump)."""
-    from vsmatch.data.official_dump import OfficialDump, is_official_dump
+    from vsmatch.training.official_dump import OfficialDump, is_official_dump
 
     p = Path(spec)
     if not p.is_file():
@@ -204,7 +204,7 @@ def collate(items: Sequence[dict], num_points: int | None, rng: np.random.Genera
     """Stack pairs into a batch: x (B,1,N,4+k), y (B,N), virt (B,400,4), img0/img1 (B,3,120,160);
     the k columns after the coordinates are ``side_inputs`` (:func:`vsmatch.side.side_array`).
     With ``label_px``, also th (B,): each pair's label threshold on y
-    (:func:`vsmatch.model.loss.label_threshold`, from its K0, K1). ``virtual`` (VIRTUAL_POINTS):
+    (:func:`vsmatch.training.loss.label_threshold`, from its K0, K1). ``virtual`` (VIRTUAL_POINTS):
     "official" takes each pair's stored virt; "matches" puts the grid over the box of all its
     correspondences (before subsampling) and corrects it onto its E.
 
@@ -253,7 +253,7 @@ def _virtual(item: dict, virtual: str) -> np.ndarray:
     _check_virtual(virtual)
     if virtual == "official":
         return item["virt"]
-    from vsmatch.data.cache import matches_extent, virtual_points
+    from vsmatch.training.cache import matches_extent, virtual_points
 
     return virtual_points(item["E"], matches_extent(item["xs"]))
 

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from vsmatch.data.cache import PairRecord, make_record
+from vsmatch.training.cache import PairRecord, make_record
 
 __all__ = ["Plane", "Scene", "random_scene", "hard_scene", "object_scene", "render", "true_correspondences",
            "synth_pair", "STYLES", "HARD_KINDS"]

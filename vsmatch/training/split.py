@@ -12,7 +12,7 @@ middlebury_dino    pairs whose both views are <= 0030           pairs whose both
 fox_pseudo_gt      all 396 pairs (pseudo GT: training only)     -
 =================  ===========================================  ================================
 
-Each rule is an (include, exclude) regex pair for :func:`vsmatch.data.build.filter_pairs`
+Each rule is an (include, exclude) regex pair for :func:`vsmatch.training.build.filter_pairs`
 (both names must match ``include``), so the same split is reproducible by hand with
 ``vsmatch dataset build PAIRS --root DIR --include REGEX ...``; ``vsmatch dataset build-shared``
 builds all of them.

@@ -20,7 +20,7 @@ group              per pair        meaning
 images through the project's front end (``load_image`` + ``model_image``, i.e. RGB, INTER_LINEAR
 to 160x120 from uint8, as the official loader), and computes the 400 virtual points from
 (R, t) the way the official dataset does. Each item has the same keys as
-:meth:`vsmatch.data.cache.PairCache.__getitem__`, so the trainer mixes both freely.
+:meth:`vsmatch.training.cache.PairCache.__getitem__`, so the trainer mixes both freely.
 
 The paths in ``pairimage_path`` are relative to wherever the dump ran (usually
 ``../raw_data/...`` from ``dump_match/``); pass ``image_root`` to resolve them from elsewhere.
@@ -33,7 +33,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from vsmatch.data.cache import essential_from_Rt, virtual_points
+from vsmatch.training.cache import essential_from_Rt, virtual_points
 from vsmatch.errors import InputError
 
 __all__ = ["OfficialDump", "is_official_dump"]

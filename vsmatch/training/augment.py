@@ -69,7 +69,7 @@ def _flip_image(img: np.ndarray, sx: float, sy: float) -> np.ndarray:
 
 
 def augment_pair(item: dict, signs: np.ndarray) -> dict:
-    """A copy of a cache item (:meth:`vsmatch.data.cache.PairCache.__getitem__`) under the
+    """A copy of a cache item (:meth:`vsmatch.training.cache.PairCache.__getitem__`) under the
     per-view sign flips ``signs`` (2, 2) from :func:`flip_signs`: xs (N,4), virt (400,4),
     R, t, E and the thumbnails transformed; ys, ratios, mutual, K0, K1, names kept."""
     s = np.asarray(signs, np.float64).reshape(2, 2)

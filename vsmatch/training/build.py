@@ -1,9 +1,9 @@
-"""Build training caches (see :mod:`vsmatch.data.cache` for the format).
+"""Build training caches (see :mod:`vsmatch.training.cache` for the format).
 
 * :func:`build_real` — any SuperGlue-format pairs file with ground truth, through exactly the
   inference front end (``FeatureCache``: SIFT-2000, 1-NN, ``model_image``; ``normalize_points``
   with the lens distortion when it is known).
-* :func:`build_synth` — rendered multi-plane scenes (:mod:`vsmatch.data.synth`).
+* :func:`build_synth` — rendered multi-plane scenes (:mod:`vsmatch.training.synth`).
 
 Both are deterministic: a real cache depends only on the images and the pairs file, a synthetic
 one only on ``(seed, pairs)`` (pair i draws from ``default_rng([seed, i])``, so the result does
@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vsmatch.data.cache import PairRecord, make_record, write_cache
-from vsmatch.data.pairs import PairInfo, read_distortion_header, read_pairs
+from vsmatch.training.cache import PairRecord, make_record, write_cache
+from vsmatch.pairs import PairInfo, read_distortion_header, read_pairs
 from vsmatch.errors import InputError, VsmatchError
 from vsmatch.features import DEFAULT_MAX_SIZE
 
@@ -35,7 +35,7 @@ def filter_pairs(
 
     Regexes are searched (``re.search``) in the names as written in the pairs file; this is how
     the train/validation split keeps whole scenes or frame ranges on one side
-    (:mod:`vsmatch.data.split`).
+    (:mod:`vsmatch.training.split`).
     """
     inc = re.compile(include) if include else None
     exc = re.compile(exclude) if exclude else None
@@ -117,9 +117,9 @@ def build_real(
 
 def synth_one(seed: int, index: int, max_tries: int = 20, style: str = "default") -> PairRecord:
     """Synthetic pair ``index`` of the dataset with ``seed`` (retries inside its own stream);
-    styles "hard" and "object" draw from ``vsmatch.data.synth.hard_scene`` / ``object_scene``
+    styles "hard" and "object" draw from ``vsmatch.training.synth.hard_scene`` / ``object_scene``
     (a stream of their own, not the default style's)."""
-    from vsmatch.data.synth import synth_pair
+    from vsmatch.training.synth import synth_pair
 
     rng = np.random.default_rng([seed, index] if style == "default" else [seed, index, 1])
     for _ in range(max_tries):

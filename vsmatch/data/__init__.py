@@ -1,1 +1,0 @@
-"""Data readers: pairs files, datasets (real pairs with GT, synthetic, HDF5 dumps)."""
