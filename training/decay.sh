@@ -6,6 +6,8 @@
 # campaign's data: campaign.sh with these options in place of its own (the last value of a
 # repeated option wins). Resumes exactly from runs/decay/state.pt; options after it override.
 #   sh training/decay.sh [--steps S]
+# runs/campaign/best.safetensors is the campaign's step-1,200 best (training/campaign.sh makes it;
+# the file itself is in the git history: git show 215d9a8:training/campaign/best.safetensors).
 cd "$(dirname "$0")/.." || exit 1
 exec sh training/campaign.sh --out runs/decay --steps 600 --essential-weight 1.0 \
-  --lr-schedule cosine --init training/campaign/best.safetensors --val-every 200 --seed 3 "$@"
+  --lr-schedule cosine --init runs/campaign/best.safetensors --val-every 200 --seed 3 "$@"
