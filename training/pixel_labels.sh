@@ -1,7 +1,7 @@
 #!/bin/sh
 # The campaign's sixth phase (issue 10): the fifth phase (training/upright.sh: same data, same
 # start, same seed, so the same batches) with the classification labels at 2 px instead of the
-# official 1e-4 in normalised units (docs/training.md "Label threshold"; 33 px on dino).
+# official 1e-4 in normalised units (docs/training.md, `--label-px`; 33 px on dino).
 # Its validation at equal steps is the A/B of the label threshold.
 # Resumes exactly from runs/pixel/state.pt; options after it override.
 #   sh training/pixel_labels.sh [--steps S]
