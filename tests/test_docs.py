@@ -20,12 +20,13 @@ MODEL_CARD = REPO_ROOT / "vsmatch" / "weights" / "MODEL_CARD.md"
 DOCS = REPO_ROOT / "docs"
 HISTORY = DOCS / "experiments.md"  # the one page where history (and dates) belong
 DATE = re.compile(r"20[0-9]{2}-[01][0-9]-[0-3][0-9]")
-LONG_OPTION = re.compile(r"(?<![\w-])--[A-Za-z][\w-]*")
+OPTION = re.compile(r"(?<![\w-])--?[A-Za-z][\w-]*")
 
 
 def _user_docs() -> list[Path]:
-    """README, docs/*.md and the Markdown shipped in the package."""
-    return [README, *sorted(DOCS.glob("*.md")), *sorted((REPO_ROOT / "vsmatch").rglob("*.md"))]
+    """README, CONTRIBUTING, docs/*.md and the Markdown shipped in the package."""
+    return [README, REPO_ROOT / "CONTRIBUTING.md", *sorted(DOCS.glob("*.md")),
+            *sorted((REPO_ROOT / "vsmatch").rglob("*.md"))]
 
 
 def _commands(group: click.Group = main, prefix: tuple[str, ...] = ()) -> dict[tuple[str, ...], click.Command]:
@@ -67,7 +68,7 @@ def _invocations(line: str):
         m = re.search(r"(?:^|[\s(])vsmatch\s+([a-z|-]+)(?:\s+([a-z][a-z-]*))?", segment)
         if not m:
             continue
-        opts = LONG_OPTION.findall(segment[m.end():])
+        opts = OPTION.findall(segment[m.end():])
         for name in m.group(1).split("|"):
             path = (name, m.group(2)) if name in groups else (name,)
             yield path, opts, commands
@@ -106,12 +107,18 @@ def test_every_option_of_a_docs_synopsis_exists() -> None:
     assert not wrong, "\n".join(wrong)
 
 
-def test_every_option_of_every_command_is_in_the_cli_page() -> None:
+def test_every_option_of_every_command_is_in_its_cli_synopsis() -> None:
+    """docs/cli.md's synopses, together, name every option of every command (`-q` or `--quiet`)."""
     text = (DOCS / "cli.md").read_text(encoding="utf-8")
-    named = set(LONG_OPTION.findall(text))
-    missing = [f"vsmatch {' '.join(path)} {o}" for path, cmd in _commands().items()
-               for o in sorted(_options(cmd)) if o.startswith("--") and o not in named]
-    assert not missing, "docs/cli.md does not name:\n" + "\n".join(missing)
+    blocks = "".join(f"```\n{b}```\n" for b in re.findall(r"^```[^\n]*\n(.*?)^```", text, re.S | re.M))
+    named: dict[tuple[str, ...], set[str]] = {}
+    for line in _code(blocks):
+        for path, opts, _ in _invocations(line):
+            named.setdefault(path, set()).update(opts)
+    missing = [f"vsmatch {' '.join(path)} {p.opts[-1]}" for path, cmd in _commands().items()
+               for p in cmd.params if isinstance(p, click.Option)
+               and not set(p.opts + p.secondary_opts) & named.get(path, set())]
+    assert not missing, "no synopsis in docs/cli.md names:\n" + "\n".join(missing)
 
 
 def test_the_tests_the_docs_cite_exist() -> None:
