@@ -87,7 +87,9 @@ def test_library_does_not_import_weights_tools():
 
 def test_package_weights_folder_holds_only_shipped_files():
     files = sorted(p.name for p in (REPO_ROOT / "vsmatch" / "weights").iterdir() if p.name != "__pycache__")
-    assert files and all(f.endswith(".safetensors") or f == "MODEL_CARD.md" for f in files), files
+    # vsformer_graph.onnx: the network's graph without weights (backend auto, < 1 MB)
+    shipped = ("MODEL_CARD.md", "vsformer_graph.onnx")
+    assert files and all(f.endswith(".safetensors") or f in shipped for f in files), files
 
 
 def test_official_checkpoint_loads_with_weights_tools_blocked():

@@ -7,7 +7,7 @@ OpenCV-shaped API::
                                        method=vsmatch.VSFORMER_RANSAC, prob=0.999, threshold=1.0)
     retval, R, t, mask = vsmatch.recoverPose(E, points1, points2, K, mask=mask)
     result = vsmatch.estimate_pose(img1, img2, K1=None, K2=None)   # the whole flow (no K: EXIF / estimated)
-    est = vsmatch.TwoViewEstimator(weights="default", backend="torch", device="cpu")
+    est = vsmatch.TwoViewEstimator(weights="default", backend="auto", device="cpu")
 
 Points are (N, 2) float pixels, masks (N, 1) uint8 0/1, t is (3, 1), as in OpenCV; images
 are file paths or (H, W, 3) uint8 RGB arrays (convert ``cv2.imread`` output with
@@ -81,7 +81,7 @@ def findEssentialMat(  # noqa: N802 - OpenCV's name
     distCoeffs1: np.ndarray | None = None,  # noqa: N803
     distCoeffs2: np.ndarray | None = None,  # noqa: N803
     weights: str = "default",
-    backend: str = "torch",
+    backend: str = "auto",
     device: str = "cpu",
 ) -> tuple[np.ndarray, np.ndarray]:
     """E (3, 3) float64 and mask (N, 1) uint8 from (N, 2) pixel correspondences.

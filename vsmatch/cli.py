@@ -71,14 +71,23 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     write_bytes_atomic(path, buf.getvalue())
 
 
-def network_options(command):
-    """The options that choose the network and where it runs (pair, batch, eval)."""
+def network_options(command=None, *, backend: str = "torch"):
+    """The options that choose the network and where it runs (pair, batch, eval, reconstruct).
+
+    ``backend``: the default of --backend. ``pair`` defaults to auto (one pose per process: not
+    importing torch is most of its start, vsmatch.runtime.choose_backend); batch and eval keep
+    torch, whose thread count their workers fix so that results do not depend on --workers.
+    """
+    if command is None:
+        return lambda cmd: network_options(cmd, backend=backend)
     for option in reversed((
         click.option("--weights", default="default", show_default=True,
                      help="VSFormer weights for the vsformer methods: 'default' or a "
                           ".safetensors/.pth file."),
-        click.option("--backend", type=click.Choice(["torch", "onnx"]), default="torch",
-                     show_default=True),
+        click.option("--backend", type=click.Choice(["auto", "torch", "onnx"]), default=backend,
+                     show_default=True,
+                     help="auto: onnxruntime for float32 .safetensors weights on the CPU when "
+                          "the weightless graph fits them (no torch import), else torch."),
         click.option("--onnx", "onnx_file", type=click.Path(path_type=Path), default=None,
                      help="ONNX graph for --backend onnx."),
         click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu",
@@ -209,7 +218,7 @@ def load_pose_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 @click.option("--threshold", default=1.0, show_default=True, type=float,
               help="Inlier threshold in pixels (as OpenCV means it).")
 @ransac_options
-@network_options
+@network_options(backend="auto")
 @click.option("--gt", "gt_file", type=click.Path(path_type=Path), default=None,
               help="Ground-truth pose (4x4 T_0to1 or 3x4 R|t) to print the errors against.")
 @click.option("--json", "json_out", type=click.Path(path_type=Path), default=None,
@@ -657,9 +666,13 @@ def batch_cmd(source: Path, out_dir: Path, pairs_file: Path | None, root: Path |
               help="Comma-separated N of the synthetic pairs the graph is checked on.")
 @click.option("--tolerance", default=1e-3, show_default=True, type=float,
               help="Max |difference| of scores and E against PyTorch (decisions replayed).")
+@click.option("--weightless", is_flag=True,
+              help="Write the graph without its parameters (inputs named by their state-dict "
+                   "keys), checked filled with --weights: what --backend auto fills from the "
+                   "weights of the same configuration.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
 def export_onnx_cmd(weights: str, out_file: Path, opset: int, check_sizes: str, tolerance: float,
-                    quiet: bool) -> None:
+                    weightless: bool, quiet: bool) -> None:
     """Export the pruner to ONNX (dynamic N), run it with onnxruntime and compare with PyTorch."""
     from rich.console import Console
     from rich.table import Table
@@ -672,7 +685,8 @@ def export_onnx_cmd(weights: str, out_file: Path, opset: int, check_sizes: str, 
         raise InputError(f"--check-sizes must be comma-separated integers, got {check_sizes!r}") from None
     if not tolerance > 0:
         raise InputError(f"--tolerance must be positive, got {tolerance}")
-    rep = export_onnx(weights, out_file, opset=opset, check_sizes=sizes, tolerance=tolerance)
+    rep = export_onnx(weights, out_file, opset=opset, check_sizes=sizes, tolerance=tolerance,
+                      weightless=weightless)
     if quiet:
         return
     console = Console()

@@ -536,8 +536,28 @@ def _side_inputs(net: nn.Module) -> tuple[str, ...]:
     return tuple(getattr(cfg, "side_inputs", ()))
 
 
-def _trace(net: nn.Module, opset: int, sample_n: int, verbose: bool) -> Any:
-    """torch.onnx.export (dynamo) of ``PrunerGraph(export_ready(net))`` -> onnx.ModelProto."""
+def parameters_as_inputs(model: Any, keys: set[str]) -> int:
+    """Turn the initializers of ``model`` (an ``onnx_ir.Model`` fresh from the exporter) that
+    hold the state-dict entries ``keys`` (named ``net.KEY`` there) into graph inputs named KEY;
+    returns how many.  Done before :func:`tidy` so that constant folding leaves every computation
+    on a parameter in the graph: the weightless graph then takes any weights of its configuration,
+    and onnxruntime folds those computations itself when it optimises the filled graph."""
+    g = model.graph
+    moved = 0
+    for name in list(g.initializers):
+        key = name.removeprefix("net.")
+        if name.startswith("net.") and key in keys:
+            value = g.initializers.pop(name)
+            value.const_value = None
+            value.name = key
+            g.inputs.append(value)
+            moved += 1
+    return moved
+
+
+def _trace(net: nn.Module, opset: int, sample_n: int, verbose: bool, weightless: bool = False) -> Any:
+    """torch.onnx.export (dynamo) of ``PrunerGraph(export_ready(net))`` -> onnx.ModelProto
+    (``weightless``: the parameters as inputs, :func:`parameters_as_inputs`)."""
     x, i0, i1 = sample_input(sample_n, side_inputs=_side_inputs(net))
     graph = PrunerGraph(export_ready(net)).eval()
     dim_n = torch.export.Dim("N", min=16)
@@ -549,6 +569,8 @@ def _trace(net: nn.Module, opset: int, sample_n: int, verbose: bool) -> Any:
                 output_names=list(OUTPUT_NAMES), external_data=False, optimize=False,
                 dynamic_shapes={"x": {1: dim_n}, "image0": None, "image1": None},
             )
+            if weightless:
+                parameters_as_inputs(prog.model, set(net.state_dict()))
             tidy(prog.model)
     except Exception as exc:  # the exporter raises many types; the message is what matters
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
@@ -596,8 +618,14 @@ def export_onnx(
     tolerance: float = TOLERANCE,
     optimize: bool = True,
     verbose: bool = False,
+    weightless: bool = False,
 ) -> ExportReport:
     """Export the pruner with ``weights`` to ``out`` and check it (see the module docstring).
+
+    ``weightless``: the graph without its parameters (inputs named by their state-dict keys,
+    ``vsmatch.runtime.onnx_backend.fill_weightless``), checked filled with ``weights`` (a
+    ``.safetensors`` file or "default"); ``vsmatch/weights/vsformer_graph.onnx`` is this graph
+    of the default weights' configuration.
 
     Raises WeightsError for unusable weights, InputError for a bad ``out``/``opset``, and
     VsmatchError when the export or its check fails (``out`` is then left untouched).
@@ -618,8 +646,10 @@ def export_onnx(
     if min(check_sizes) < MIN_POINTS:
         raise InputError(f"check sizes must be >= {MIN_POINTS}")
     net, label, sha = _load_net(weights)
+    if weightless and not sha:
+        raise InputError("a weightless export is checked with a weights file: pass --weights FILE")
     t0 = time.perf_counter()
-    model = _trace(net, opset, TRACE_N, verbose)
+    model = _trace(net, opset, TRACE_N, verbose, weightless=weightless)
     n_rewritten = reductions_as_matmul(model) if optimize else 0
     export_s = time.perf_counter() - t0
 
@@ -642,6 +672,8 @@ def export_onnx(
         "exported_with": f"torch {torch.__version__}, onnx {onnx.__version__}",
         "outputs": ",".join(OUTPUT_NAMES),
     }
+    if weightless:  # the graph holds no weights: fill_weightless records the ones it is given
+        meta.update(weights="", weights_sha256="", weightless="1")
     # The exporter annotates every node with its Python stack trace and FX node (a third of
     # the file, and local paths); a deployed graph needs none of it.
     for nd in model.graph.node:
@@ -657,7 +689,12 @@ def export_onnx(
         onnx.save_model(model, tmp)
         from vsmatch.runtime.onnx_backend import OnnxPruner
 
-        sess = OnnxPruner(tmp, reuse_optimised=False)  # a check, not a graph to keep
+        from vsmatch.model import DEFAULT_WEIGHTS
+
+        filled_with = None
+        if weightless:
+            filled_with = DEFAULT_WEIGHTS if str(weights) == "default" else Path(weights)
+        sess = OnnxPruner(tmp, reuse_optimised=False, weights=filled_with)  # a check, not a graph to keep
         checks = []
         net64 = copy.deepcopy(net).double()
         for n in check_sizes:

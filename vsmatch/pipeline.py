@@ -214,7 +214,7 @@ class _Timer:
 _PRUNERS: dict[tuple, Any] = {}
 
 
-def default_pruner(backend: str = "torch", weights: str = "default", device: str = "cpu",
+def default_pruner(backend: str = "auto", weights: str = "default", device: str = "cpu",
                    onnx: str | None = None, precision: str = "auto"):
     """One pruner per configuration per process (loading weights is not free).
     precision: "auto", "fp32" or "bf16" (``vsmatch.runtime.precision``)."""
@@ -476,14 +476,15 @@ class TwoViewEstimator:
     shrunk to this longer side (``features.DEFAULT_MAX_SIZE``; 0 = full size); keypoints and
     intrinsics stay in the original pixels. ``sift_side_by_side``: the two images of a pair
     go through SIFT at once (one OpenCV thread each) or one after the other; None chooses by
-    the CPU (``features.sift_schedule``).
+    the CPU (``features.sift_schedule``). ``backend``: "auto" (onnxruntime where it fits the
+    weights, else PyTorch: ``vsmatch.runtime.choose_backend``), "torch" or "onnx".
     """
 
     def __init__(
         self,
         method: str = DEFAULT_METHOD,
         weights: str = "default",
-        backend: str = "torch",
+        backend: str = "auto",
         device: str = "cpu",
         threshold: float = 1.0,
         prob: float = 0.999,

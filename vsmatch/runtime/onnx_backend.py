@@ -13,6 +13,12 @@ kept, as onnxruntime can write it, in :func:`optimised_graph_dir` under a key of
 SHA-256, the onnxruntime version and the CPU (the optimised graph may use the CPU's layouts),
 and later sessions load that file with optimisation off (0.25 s there; the same outputs). A cache that cannot be
 written or read is skipped: the graph is then optimised at every start, as before.
+
+Weights without a graph: :data:`WEIGHTLESS_GRAPH` is the network's graph with its parameters
+as inputs named by their state-dict keys (``vsmatch export-onnx --weightless``).
+``OnnxPruner(WEIGHTLESS_GRAPH, weights=FILE)`` fills them from a ``.safetensors`` file of the
+same configuration (numpy, no torch) before optimising; the optimised graph is cached under a
+key of both files, so later starts read only that.  This is what ``--backend auto`` runs.
 """
 from __future__ import annotations
 
@@ -29,7 +35,8 @@ from vsmatch.errors import InputError, TooFewMatchesError, VsmatchError, Weights
 from vsmatch.geometry import epipolar_distance
 from vsmatch.runtime import PrunerOutput, with_side
 
-__all__ = ["OnnxPruner", "GRAPH_INPUTS", "REQUIRED_OUTPUTS", "optimised_graph_dir"]
+__all__ = ["OnnxPruner", "GRAPH_INPUTS", "REQUIRED_OUTPUTS", "WEIGHTLESS_GRAPH", "fill_weightless",
+           "optimised_graph_dir"]
 
 #: name -> (element type, shape); None is a dynamic dimension (the number of correspondences);
 #: x has 4 + k columns for weights with k side inputs (metadata ``side_inputs``)
@@ -41,6 +48,8 @@ GRAPH_INPUTS: dict[str, tuple[str, tuple[int | None, ...]]] = {
 REQUIRED_OUTPUTS = ("scores", "E", "epi", "kept")
 FORMAT = "vsmatch.vsformer-pruner"  # = vsmatch.export.FORMAT (not imported: export needs torch)
 MIN_POINTS = 16  # = vsmatch.model.MIN_POINTS, unless the graph's metadata says otherwise
+#: the default network's graph without weights (module docstring)
+WEIGHTLESS_GRAPH = Path(__file__).resolve().parent.parent / "weights" / "vsformer_graph.onnx"
 
 
 def optimised_graph_dir() -> Path | None:
@@ -53,20 +62,72 @@ def optimised_graph_dir() -> Path | None:
     return (Path(xdg) if xdg else Path.home() / ".cache") / "vsmatch" / "onnx"
 
 
-def _optimised_graph_path(graph: Path, ort_version: str) -> Path | None:
-    """The cache file of ``graph`` optimised by this onnxruntime on this CPU, or None."""
+def _optimised_graph_path(files: list[Path], ort_version: str) -> Path | None:
+    """The cache file of the graph made from ``files`` (the graph, and the weights it is filled
+    with) optimised by this onnxruntime on this CPU, or None."""
     folder = optimised_graph_dir()
     if folder is None:
         return None
+    from vsmatch.runtime import weights_digest
     from vsmatch.runtime.precision import cpu_description, cpu_flags
 
-    h = hashlib.sha256()
-    with graph.open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
+    digests = "|".join(weights_digest(f) for f in files)
     cpu = cpu_description() + " " + " ".join(sorted(cpu_flags()))
-    key = hashlib.sha256(f"{h.hexdigest()}|{ort_version}|{cpu}".encode()).hexdigest()[:32]
+    key = hashlib.sha256(f"{digests}|{ort_version}|{cpu}".encode()).hexdigest()[:32]
     return folder / f"{key}.onnx"
+
+
+def fill_weightless(graph: str | os.PathLike, weights: str | os.PathLike) -> bytes:
+    """The serialised graph of ``graph`` (parameters as inputs) with its parameters taken from
+    the ``.safetensors`` file ``weights`` (as float32, the dtype the torch backend computes in).
+
+    WeightsError when the weights' configuration differs from the one the graph was exported
+    with, or a parameter is missing or has another shape.
+    """
+    import onnx
+    from onnx import numpy_helper
+    from safetensors import safe_open
+
+    from vsmatch.runtime import weights_digest
+
+    graph, weights = Path(graph), Path(weights)
+    try:
+        model = onnx.load(str(graph))
+    except Exception as exc:
+        raise WeightsError(f"cannot load ONNX graph {graph}: {_first_line(exc)}") from None
+    meta = {p.key: p.value for p in model.metadata_props}
+    try:
+        fh_ctx = safe_open(str(weights), framework="np")
+    except Exception as exc:
+        raise WeightsError(f"cannot read weights {weights}: {_first_line(exc)}") from None
+    with fh_ctx as fh:
+        wmeta = fh.metadata() or {}
+        try:
+            same = json.loads(wmeta.get("config", "null")) == json.loads(meta.get("config", "{}"))
+        except ValueError:
+            same = False
+        if not same:
+            raise WeightsError(f"weights {weights} have another configuration than the graph {graph}")
+        names = set(fh.keys())
+        inputs = []
+        for inp in model.graph.input:
+            if inp.name in GRAPH_INPUTS:
+                inputs.append(inp)
+                continue
+            if inp.name not in names:
+                raise WeightsError(f"weights {weights} have no {inp.name!r} (graph {graph})")
+            dtype = onnx.helper.tensor_dtype_to_np_dtype(inp.type.tensor_type.elem_type)
+            a = np.ascontiguousarray(fh.get_tensor(inp.name).astype(dtype))
+            want = tuple(d.dim_value for d in inp.type.tensor_type.shape.dim)
+            if a.shape != want:
+                raise WeightsError(f"weights {weights}: {inp.name} has shape {a.shape}, expected {want}")
+            model.graph.initializer.append(numpy_helper.from_array(a, inp.name))
+    del model.graph.input[:]
+    model.graph.input.extend(inputs)
+    meta.update(weights=str(weights), weights_sha256=weights_digest(weights), weightless_graph=graph.name)
+    meta.pop("weightless", None)
+    onnx.helper.set_model_props(model, meta)
+    return model.SerializeToString()
 
 
 def _first_line(exc: BaseException) -> str:
@@ -78,25 +139,32 @@ def _first_line(exc: BaseException) -> str:
 class OnnxPruner:
     """VSFormer as an ONNX graph run by onnxruntime (CPU).
 
-    path: a ``.onnx`` file written by ``vsmatch export-onnx``.  threads: intra-op threads
-    (None: onnxruntime's default, one per physical core).  reuse_optimised: keep and reuse
-    onnxruntime's optimised graph (module docstring; ``optimised_from_cache`` says whether this
-    session came from it).  A missing, unreadable or foreign graph raises WeightsError with a
-    one-line message.
+    path: a ``.onnx`` file written by ``vsmatch export-onnx``, or with ``weights`` (a
+    ``.safetensors`` file) a weightless graph (:func:`fill_weightless`).  threads: intra-op
+    threads (None: onnxruntime's default, one per physical core).  reuse_optimised: keep and
+    reuse onnxruntime's optimised graph (module docstring; ``optimised_from_cache`` says whether
+    this session came from it).  A missing, unreadable or foreign graph (or unfitting weights)
+    raises WeightsError with a one-line message.
     """
 
     def __init__(self, path: str | os.PathLike, threads: int | None = None,
-                 reuse_optimised: bool = True) -> None:
+                 reuse_optimised: bool = True, weights: str | os.PathLike | None = None) -> None:
         p = Path(path)
         if not p.is_file():
             raise WeightsError(f"ONNX file not found: {p}")
+        files = [p]
+        if weights is not None:
+            files.append(Path(weights))
+            if not files[1].is_file():
+                raise WeightsError(f"weights file not found: {files[1]}")
         try:
             import onnxruntime as ort
         except ModuleNotFoundError:
             raise VsmatchError("the onnx backend needs onnxruntime: pip install onnxruntime") from None
         self.path = p
+        self.weights = files[1] if weights is not None else None
         self.optimised_from_cache = False
-        cached = _optimised_graph_path(p, ort.__version__) if reuse_optimised else None
+        cached = _optimised_graph_path(files, ort.__version__) if reuse_optimised else None
         if cached is not None and cached.is_file():
             try:
                 self.session = ort.InferenceSession(str(cached), self._options(ort, threads, False),
@@ -105,12 +173,14 @@ class OnnxPruner:
             except Exception:  # a damaged cache file: drop it and optimise again
                 cached.unlink(missing_ok=True)
         if not self.optimised_from_cache:
-            self.session = self._optimise(ort, p, threads, cached)
+            source = p if self.weights is None else fill_weightless(p, self.weights)
+            self.session = self._optimise(ort, source, threads, cached)
         self.metadata: dict[str, str] = dict(self.session.get_modelmeta().custom_metadata_map)
         self.side_inputs: tuple[str, ...] = tuple(
             n for n in self.metadata.get("side_inputs", "").split(",") if n)
         self._check_signature()
         self.min_points = int(self.metadata.get("min_points", MIN_POINTS))
+        self.precision, self.precision_reason = "fp32", "the ONNX graph runs in float32"
         self.output_names = [o.name for o in self.session.get_outputs()]
 
     @staticmethod
@@ -119,13 +189,18 @@ class OnnxPruner:
         so.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if optimise
                                        else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
         so.log_severity_level = 3  # errors only: a CLI prints one line per failure
+        # Threads that spin while they wait take the CPU from every other process of a small
+        # shared machine (the torch backend's OMP_WAIT_POLICY=PASSIVE, vsmatch/__init__.py);
+        # onnxruntime's spin too by default (docs/benchmarks.md: the cost of each setting).
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         if threads is not None:
             so.intra_op_num_threads = int(threads)
         return so
 
-    def _optimise(self, ort: Any, graph: Path, threads: int | None, cached: Path | None) -> Any:
-        """A session on ``graph`` optimised now; the optimised graph is stored at ``cached``
-        (atomically: written beside it under a temporary name, then renamed) when given."""
+    def _optimise(self, ort: Any, graph: Path | bytes, threads: int | None, cached: Path | None) -> Any:
+        """A session on ``graph`` (a file or a serialised model) optimised now; the optimised
+        graph is stored at ``cached`` (atomically: written beside it under a temporary name,
+        then renamed) when given."""
         so = self._options(ort, threads, optimise=True)
         tmp = None
         if cached is not None:
@@ -138,11 +213,12 @@ class OnnxPruner:
             except OSError:
                 tmp = None  # no cache here: optimise at every start
         try:
-            session = ort.InferenceSession(str(graph), so, providers=["CPUExecutionProvider"])
+            session = ort.InferenceSession(graph if isinstance(graph, bytes) else str(graph), so,
+                                           providers=["CPUExecutionProvider"])
         except Exception as exc:  # InvalidProtobuf, Fail, InvalidGraph, NoSuchFile ...
             if tmp is not None:
                 tmp.unlink(missing_ok=True)
-            raise WeightsError(f"cannot load ONNX graph {graph}: {_first_line(exc)}") from None
+            raise WeightsError(f"cannot load ONNX graph {self.path}: {_first_line(exc)}") from None
         if tmp is not None:
             try:
                 if tmp.stat().st_size > 0:
