@@ -141,6 +141,9 @@ def check_network_files(method: str | None, weights: str, backend: str, onnx_fil
         return  # classic and ratio methods load no network
     if precision == "bf16" and device != "cpu":
         raise InputError("--precision bf16 is implemented for the CPU only")
+    if backend == "auto":  # a weights file (torch, or the weightless graph filled) or a graph
+        given_graph = onnx_file is not None or str(weights).endswith(".onnx")
+        backend = "onnx" if given_graph else "torch"
     if backend == "torch":
         if weights != "default" and not Path(weights).is_file():
             raise WeightsError(f"weights file not found: {weights}")
