@@ -299,7 +299,7 @@ def test_input_errors_are_one_line(shared_data: Path, tmp_path: Path) -> None:
     code, msg = run(folder, "--out", out, "--K", tmp_path / "missing.txt")
     assert code == 2 and "intrinsics file not found" in msg
     code, msg = run(folder, "--out", out, "--K", K, "--method", "nonsense")
-    assert code == 1 and "unknown method" in msg
+    assert code == 2 and "unknown method" in msg
     code, msg = run(folder, "--out", K, "--K", K)
     assert code == 2 and "not a folder" in msg
     empty = tmp_path / "empty"

@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 
 from conftest import run_cli
+from exif_writer import jpeg_with_exif
 from vsmatch.batch import BatchPair, run_batch
-from vsmatch.batch.selfcal import ImageInfo, calibration_pairs, combine_focals, group_key
-from vsmatch.intrinsics import jpeg_with_exif
+from vsmatch.batch.cameras import ImageInfo
+from vsmatch.batch.selfcal import calibration_pairs, combine_focals, group_key
 
 SMALL = (768, 512)  # half of the shared 1536x1024: the GT focal halves too
 N_IMAGES = 6

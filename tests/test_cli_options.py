@@ -78,7 +78,7 @@ def test_help_texts() -> None:
 
 def test_pair_quiet_prints_nothing_but_errors(example_pair: Path, tmp_path: Path) -> None:
     """A warning (implausible EXIF focal length) is printed normally and not with -q."""
-    from vsmatch.intrinsics import jpeg_with_exif
+    from exif_writer import jpeg_with_exif
 
     imgs = []
     for name in ("image0", "image1"):

@@ -18,11 +18,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from exif_writer import jpeg_with_exif
 from vsmatch.camera import Camera, load_camera_table, load_cameras
 from vsmatch.pairs import read_pairs
 from vsmatch.errors import VsmatchError
 from vsmatch.features import load_image
-from vsmatch.intrinsics import EXIF_FOCAL_RANGE, exif_intrinsics, jpeg_with_exif
+from vsmatch.camera.exif import EXIF_FOCAL_RANGE, exif_intrinsics
 
 FUZZ_EXAMPLES = 100
 FUZZ_EXAMPLES_SLOW = 3000

@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from conftest import read_gt_pair, run_cli
-from vsmatch.intrinsics import estimate_focals, fundamental_from_essential, jpeg_with_exif
+from exif_writer import jpeg_with_exif
+from vsmatch.camera.selfcal import estimate_focals
+from vsmatch.geometry import fundamental_from_essential
 
 SIZE = (1024, 768)
 R_GENERIC = cv2.Rodrigues(np.array([0.1, -0.25, 0.08]))[0]

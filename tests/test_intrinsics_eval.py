@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
+from exif_writer import jpeg_with_exif
 from vsmatch import evaluate as ev
 from vsmatch.errors import InputError
-from vsmatch.intrinsics import jpeg_with_exif
 
 
 def first_pair_folder(shared_data: Path, tmp_path: Path, exif: bool) -> Path:

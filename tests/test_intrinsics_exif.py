@@ -9,15 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
+from exif_writer import jpeg_with_exif
 from vsmatch.features import load_image
-from vsmatch.intrinsics import (
-    camera_from_exif,
-    exif_intrinsics,
-    guess_camera,
-    jpeg_with_exif,
-    prior_camera,
-    same_camera,
-)
+from vsmatch.camera.exif import camera_from_exif, exif_intrinsics, guess_camera, prior_camera
+from vsmatch.camera.selfcal import same_camera
 
 FOCAL_MM, FP_XRES, FP_YRES, FP_UNIT = 0x920A, 0xA20E, 0xA20F, 0xA210
 PIXEL_X = 0xA002

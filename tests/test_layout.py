@@ -107,3 +107,41 @@ def test_official_checkpoint_loads_with_weights_tools_blocked():
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO_ROOT, timeout=300)
     assert p.returncode == 0, p.stderr
     assert p.stdout.split()[0] == "default"
+
+
+def _cycle(graph):
+    """One import cycle of ``graph`` as a list of modules, or None (depth-first search)."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    path: list[str] = []
+
+    def visit(m):
+        state[m] = 1
+        path.append(m)
+        for t in sorted(graph[m]):
+            if state.get(t) == 1:
+                return path[path.index(t):] + [t]
+            if t not in state:
+                found = visit(t)
+                if found:
+                    return found
+        path.pop()
+        state[m] = 2
+        return None
+
+    for m in sorted(graph):
+        if m not in state:
+            found = visit(m)
+            if found:
+                return found
+    return None
+
+
+def test_cycle_finder_finds_a_cycle():
+    assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == ["a", "b", "c", "a"]
+    assert _cycle({"a": {"b"}, "b": set()}) is None
+
+
+def test_no_import_cycle():
+    """No cycle among vsmatch's modules, counting imports inside functions (a package's
+    ``__init__`` that re-exports its modules is an arrow like any other)."""
+    assert _cycle(GRAPH) is None, " -> ".join(_cycle(GRAPH))

@@ -9,7 +9,7 @@ import torch
 
 from vsmatch.errors import TooFewMatchesError, WeightsError
 from vsmatch.model import VSFormer, VSFormerConfig, load
-from vsmatch.model import vsformer as vsformer_module
+from vsmatch.model import loading as loading_module
 from vsmatch.model.blocks import BatchNorm
 
 @pytest.fixture(autouse=True, scope="module")
@@ -191,7 +191,7 @@ def test_training_gradient_paths():
 
 
 def test_load_errors(tmp_path, monkeypatch):
-    monkeypatch.setattr(vsformer_module, "DEFAULT_WEIGHTS", tmp_path / "absent.safetensors")
+    monkeypatch.setattr(loading_module, "DEFAULT_WEIGHTS", tmp_path / "absent.safetensors")
     with pytest.raises(WeightsError, match="default VSFormer weights not found"):
         load("default")
     with pytest.raises(WeightsError, match="not found"):

@@ -98,6 +98,26 @@ def test_call_input_checks(tmp_path: Path) -> None:
         pr(bad, img, img)
 
 
+@pytest.mark.parametrize("backend", ["torch", "onnx"])
+def test_both_backends_refuse_bad_input_alike(tmp_path: Path, backend: str) -> None:
+    """The same bad input raises the same error type, with the same message, in both backends."""
+    from vsmatch.runtime.torch_backend import TorchPruner
+
+    pr = TorchPruner() if backend == "torch" else OnnxPruner(_graph(tmp_path / "sig.onnx"))
+    img = np.zeros((3, 120, 160), np.float32)
+    nan = np.zeros((100, 4), np.float32)
+    nan[3, 1] = np.nan
+    cases = [(np.zeros((15, 4), np.float32), img, TooFewMatchesError, "at least 16"),
+             (np.zeros((100, 3), np.float32), img, InputError, "\\(N, 4\\)"),
+             (np.zeros((100, 4), np.float32), np.zeros((3, 60, 80), np.float32), InputError, "model image 1"),
+             (nan, img, InputError, "NaN")]
+    for xn, img1, error, match in cases:
+        with pytest.raises(error, match=match) as e:
+            pr(xn, img, img1)
+        assert type(e.value) is error
+        _one_line(e.value)
+
+
 def test_get_pruner_needs_a_graph() -> None:
     with pytest.raises(WeightsError, match="--onnx"):
         get_pruner(backend="onnx")

@@ -290,7 +290,7 @@ class PairEvaluator:
         cam1 = Camera(pair.K1, self.dist, int(f1.image_size[0]), int(f1.image_size[1]))
         self._guesses = None
         if self.settings.intrinsics != "gt":
-            from vsmatch.intrinsics import guess_camera
+            from vsmatch.camera.exif import guess_camera
 
             use_exif = self.settings.intrinsics == "exif"
             self._guesses = (guess_camera(self.root / pair.name0, f0.image_size, use_exif),

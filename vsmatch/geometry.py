@@ -286,6 +286,14 @@ def pose_from_essential(
     return R, t, ok
 
 
+def fundamental_from_essential(E: np.ndarray, K0: np.ndarray, K1: np.ndarray) -> np.ndarray:
+    """F = K1⁻ᵀ E K0⁻¹ (x1ᵀ F x0 = 0 in pixels), scaled to unit Frobenius norm; a zero (or
+    non-finite) F is returned as it is instead of dividing by its norm."""
+    F = np.linalg.inv(K1).T @ np.asarray(E, np.float64).reshape(3, 3) @ np.linalg.inv(K0)
+    n = np.linalg.norm(F)
+    return F / n if n > 0 and np.isfinite(n) else F
+
+
 def sampson_sq(F: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
     """Squared Sampson distances of (N, 2) matches p0 -> p1 under F (x1ᵀ F x0 = 0): pixels²
     for pixel points and a fundamental matrix, normalised units² for normalised points and E."""

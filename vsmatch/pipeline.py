@@ -32,6 +32,8 @@ import numpy as np
 
 from vsmatch import robust
 from vsmatch.camera import Camera, CameraLike, as_camera, normalize_points
+from vsmatch.camera.exif import CameraGuess, guess_camera
+from vsmatch.camera.selfcal import refit_focals, unknown_focals
 from vsmatch.errors import (
     DegenerateGeometryError,
     EstimationError,
@@ -51,7 +53,7 @@ from vsmatch.features import (
     sift_schedule,
     to_rgb_uint8,
 )
-from vsmatch.geometry import pose_from_essential
+from vsmatch.geometry import fundamental_from_essential, pose_from_essential
 from vsmatch.side import side_array
 from vsmatch.threads import fixed_opencv_threads
 
@@ -116,7 +118,7 @@ class PoseResult:
     mutual: np.ndarray | None = None
     image_size0: tuple[int, int] | None = None
     image_size1: tuple[int, int] | None = None
-    # The intrinsics used (see vsmatch/intrinsics.py): K (3, 3) of each image, where each came
+    # The intrinsics used (see vsmatch/camera/): K (3, 3) of each image, where each came
     # from ('file', 'exif', 'estimated', 'prior'), the warnings of the focal-length estimation,
     # and the matches the robust stage saw (M,) bool (the network's kept set, the ratio test's
     # survivors, or all matches), from which a focal length is estimated.
@@ -133,8 +135,6 @@ class PoseResult:
         unit Frobenius norm; None when the K are unknown."""
         if self.K0 is None or self.K1 is None:
             return None
-        from vsmatch.intrinsics import fundamental_from_essential
-
         return fundamental_from_essential(self.E, self.K0, self.K1)
 
     @property
@@ -357,15 +357,6 @@ def estimate_from_matches(
     )
 
 
-def _as_centred(pts_px: np.ndarray, cam: Camera, size: tuple[int, int]) -> np.ndarray:
-    """(N, 2) pixels of ``cam`` -> the same rays in a distortion-free camera with cam's mean focal
-    length and the principal point at the image centre."""
-    from vsmatch.camera import denormalize_points
-    from vsmatch.intrinsics import centred_camera
-
-    return denormalize_points(normalize_points(pts_px, cam), centred_camera(cam.mean_focal, size))
-
-
 def estimate_with_guesses(
     kpts0: np.ndarray,
     kpts1: np.ndarray,
@@ -383,86 +374,56 @@ def estimate_with_guesses(
 ) -> PoseResult:
     """:func:`estimate_from_matches` when an image's focal length may be unknown.
 
-    guess0/guess1: ``intrinsics.CameraGuess`` (a file or EXIF camera, or the prior). With a
+    guess0/guess1: ``camera.exif.CameraGuess`` (a file or EXIF camera, or the prior). With a
     prior, the first pass (network normalisation included) runs with it, the focal length is
-    estimated on the matches the robust stage saw (:func:`intrinsics.estimate_focals`, one
-    focal when ``intrinsics.same_camera``), and the calibrated estimation runs again with it.
+    estimated on the matches the robust stage saw (:func:`camera.selfcal.refit_focals`, one
+    focal when ``camera.selfcal.same_camera``), and the calibrated estimation runs again with it.
     When it is not recoverable the prior stays, with a warning in ``PoseResult.warnings``.
     When no image needs a prior, EXIF focal lengths (rounded to whole millimetres of the 35 mm
     equivalent) are refined the same way but kept within their rounding interval
     (``CameraGuess.focal_tolerance``); their source stays ``exif``.
     """
-    from vsmatch.intrinsics import centred_camera, estimate_focals, same_camera
-
     timings = {} if timings is None else timings
     kw = dict(model_img0=model_img0, model_img1=model_img1, method=method, pruner=pruner,
               threshold=threshold, prob=prob, max_iters=max_iters, timings=timings)
     res = estimate_from_matches(kpts0, kpts1, matches, guess0.camera, guess1.camera, **kw)
     warnings = [w for w in (guess0.warning, guess1.warning) if w]
     sources = [guess0.source, guess1.source]
-    guesses = (guess0, guess1)
-    free = [s == "prior" for s in sources]
-    # EXIF focal lengths are rounded: without a prior in the pair, the pair refines them within
-    # their rounding interval (a focal length is never moved outside what EXIF says).
-    bounded = [not any(free) and g.source == "exif" and g.focal_tolerance > 0 for g in guesses]
-    unknown = [f or b for f, b in zip(free, bounded)]
-    if any(unknown):
-        prefix, _ = parse_method(method)
-        if prefix and res.candidates is not None:
-            sel = res.candidates  # the network's kept set, the ratio test's survivors
-        elif any(free):
-            # A classic method on all NN matches: its inliers under the prior K are biased
-            # towards that K (8.8 % median focal error on strecha against 3.5 % from the ratio
-            # test's survivors, docs/intrinsics.md), so the focal comes from the survivors.
-            sel = np.asarray(matches.ratios, np.float64).reshape(-1) < LOWE_RATIO
-            if sel.sum() < 2 * MIN_MATCHES:
-                sel = res.inliers
-        else:
-            # Under EXIF's K (about 1 % off) the inliers are not biased and are the better set
-            # (strecha, poselib: median pose error 0.78 deg against 0.92 from the survivors).
-            sel = res.inliers
-        mi = res.matches[sel]
+    free, bounded = unknown_focals(guess0, guess1)
+    if any(free) or any(bounded):
+        mi = res.matches[_focal_votes(res, matches, method, any(free))]
         p0 = np.asarray(kpts0, np.float64).reshape(-1, 2)[mi[:, 0]]
         p1 = np.asarray(kpts1, np.float64).reshape(-1, 2)[mi[:, 1]]
-        known = [None if u else g.camera.mean_focal for u, g in zip(unknown, guesses)]
-        # A known camera enters the solver as an ideal centred one with its mean focal length
-        # (its points undistorted and re-projected), which is what estimate_focals assumes.
-        if known[0] is not None:
-            p0 = _as_centred(p0, guess0.camera, guess0.size)
-        if known[1] is not None:
-            p1 = _as_centred(p1, guess1.camera, guess1.size)
         with _Timer(timings, "focal"):
-            est = estimate_focals(p0, p1, guess0.size, guess1.size, known[0], known[1],
-                                  shared=all(unknown) and same_camera(guess0, guess1),
-                                  threshold=threshold)
-        if est.ok:
-            cams = [guess0.camera, guess1.camera]
-            for i, f in enumerate((est.focal0, est.focal1)):
-                if f is None:
-                    continue
-                g = guesses[i]
-                if bounded[i]:
-                    f0 = g.camera.mean_focal
-                    f = float(np.clip(f, f0 * (1 - g.focal_tolerance), f0 * (1 + g.focal_tolerance)))
-                    cams[i] = centred_camera(f, g.size)
-                else:
-                    cams[i] = centred_camera(f, g.size)
-                    sources[i] = "estimated"
+            fit = refit_focals(p0, p1, guess0, guess1, threshold)
+        if fit.warning:
+            warnings.append(fit.warning)
+        if fit.cameras is not None:
             try:
-                res = estimate_from_matches(kpts0, kpts1, matches, cams[0], cams[1], **kw)
+                res = estimate_from_matches(kpts0, kpts1, matches, *fit.cameras, **kw)
+                sources = list(fit.sources)
             except EstimationError as exc:
-                sources = [guess0.source, guess1.source]
                 warnings.append(f"the estimated focal length gave no pose ({exc}); using "
                                 + ("the prior" if any(free) else "EXIF as it is"))
-        elif any(free):
-            which = " and ".join(f"image {i}" for i, s in enumerate(sources) if s == "prior")
-            warnings.append(
-                f"focal length of {which} not recoverable from this pair: {est.reason}; using "
-                "the prior 1.2 x max(w, h) (pass --K for a reliable pose)")
-        # (EXIF that the pair cannot refine stays as it is: nothing to warn about)
     res.K0_source, res.K1_source = sources
     res.warnings = warnings
     return res
+
+
+def _focal_votes(res: PoseResult, matches: Matches, method: str, prior: bool) -> np.ndarray:
+    """The matches (M,) bool of a first pass that the focal length is estimated from."""
+    prefix, _ = parse_method(method)
+    if prefix and res.candidates is not None:
+        return res.candidates  # the network's kept set, the ratio test's survivors
+    if not prior:
+        # Under EXIF's K (about 1 % off) the inliers are not biased and are the better set
+        # (strecha, poselib: median pose error 0.78 deg against 0.92 from the survivors).
+        return res.inliers
+    # A classic method on all NN matches: its inliers under the prior K are biased towards
+    # that K (8.8 % median focal error on strecha against 3.5 % from the ratio test's
+    # survivors, docs/intrinsics.md), so the focal comes from the survivors.
+    sel = np.asarray(matches.ratios, np.float64).reshape(-1) < LOWE_RATIO
+    return sel if sel.sum() >= 2 * MIN_MATCHES else res.inliers
 
 
 ImageLike = "str | os.PathLike | np.ndarray"
@@ -574,8 +535,6 @@ class TwoViewEstimator:
         EXIF (``use_exif``), else its focal length is estimated from the pair
         (:func:`estimate_with_guesses`); ``PoseResult.K0_source``/``K1_source`` say which.
         """
-        from vsmatch.intrinsics import CameraGuess, guess_camera
-
         t_start = time.perf_counter()
         timings: dict[str, float] = {}
         cam0 = as_camera(K0) if K0 is not None else None

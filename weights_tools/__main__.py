@@ -56,7 +56,8 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
         raise WeightsError(f"weights file not found: {path}")
     print(f"file:       {path} ({path.stat().st_size:,} bytes, sha256 {file_sha256(path)[:16]}...)")
     if path.suffix == ".safetensors":
-        from vsmatch.model.vsformer import build_from_state_dict, config_from_metadata, read_safetensors
+        from vsmatch.model.loading import config_from_metadata, read_safetensors
+        from vsmatch.model.vsformer import build_from_state_dict
 
         tensors, meta = read_safetensors(path)
         net = build_from_state_dict(tensors, config_from_metadata(meta, path), path)

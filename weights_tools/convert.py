@@ -65,7 +65,8 @@ def half_file(src: str | Path, dst: str | Path,
 
     from vsmatch.errors import WeightsError
     from vsmatch.files import write_bytes_atomic
-    from vsmatch.model.vsformer import build_from_state_dict, config_from_metadata, read_safetensors
+    from vsmatch.model.loading import config_from_metadata, read_safetensors
+    from vsmatch.model.vsformer import build_from_state_dict
     from vsmatch.training.train import SNAPSHOT_FORMAT
 
     src, dst = Path(src), Path(dst)

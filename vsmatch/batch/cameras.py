@@ -16,8 +16,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from vsmatch.batch.pairing import BatchPair
 from vsmatch.camera import Camera, CameraTable, load_camera, load_camera_table
+from vsmatch.camera.exif import guess_camera
 from vsmatch.errors import InputError, VsmatchError, one_line
 
 
@@ -85,3 +88,21 @@ def camera_signature(intrinsics: Intrinsics, pair: BatchPair) -> str:
     sig = [[float(v) for v in c.K.ravel()] + ([] if c.dist is None else [float(v) for v in c.dist])
            for c in cams]
     return json.dumps(sig)
+
+
+@dataclass(frozen=True)
+class ImageInfo:
+    """What the feature stage learnt about one image for self-calibration: its size as
+    loaded (orientation applied), its EXIF camera (K or None) and the EXIF "Make Model"."""
+
+    size: tuple[int, int]
+    exif_K: np.ndarray | None
+    camera_id: str | None
+    warning: str | None = None
+
+
+def image_info(path: Path, image_size: tuple[int, int]) -> ImageInfo:
+    """``ImageInfo`` of an image the feature stage has read (``image_size`` = (w, h))."""
+    g = guess_camera(path, image_size)
+    return ImageInfo((int(image_size[0]), int(image_size[1])),
+                     g.camera.K if g.source == "exif" else None, g.camera_id, g.warning)

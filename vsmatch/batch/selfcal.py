@@ -1,7 +1,7 @@
 """Step 2b of a batch run given no intrinsics (no --K, --cameras or K in the pairs file): each
 image's camera from the photos themselves.
 
-* An image whose EXIF gives a focal length (``intrinsics.guess_camera``) uses that camera
+* An image whose EXIF gives a focal length (``camera.exif.guess_camera``) uses that camera
   (source ``exif``), principal point at the centre.
 * The others are grouped by camera: the same size and the same EXIF camera ("Make Model", or
   none). One focal length is estimated per group, shared by all its images, from up to
@@ -22,40 +22,23 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from vsmatch.batch.cameras import ImageInfo
 from vsmatch.batch.pairing import BatchPair
 from vsmatch.batch.results import Layout, file_stamp, json_bytes, write_atomic
+from vsmatch.batch.stages import run_task
+from vsmatch.camera.exif import PRIOR_FOCAL_FACTOR, centred_camera
 
 #: Pairs per camera group that estimate its focal length. The median of 20 shared-focal
 #: estimates is within about 1 % of the true focal on strecha (docs/intrinsics.md); more
 #: pairs cost a network pass each for little gain.
 CALIBRATION_PAIRS = 20
 CAMERAS_VERSION = 1
-
-
-@dataclass(frozen=True)
-class ImageInfo:
-    """What the feature stage learnt about one image for self-calibration: its size as
-    loaded (orientation applied), its EXIF camera (K or None) and the EXIF "Make Model"."""
-
-    size: tuple[int, int]
-    exif_K: np.ndarray | None
-    camera_id: str | None
-    warning: str | None = None
-
-
-def image_info(path: Path, image_size: tuple[int, int]) -> ImageInfo:
-    """``ImageInfo`` of an image the feature stage has read (``image_size`` = (w, h))."""
-    from vsmatch.intrinsics import guess_camera
-
-    g = guess_camera(path, image_size)
-    return ImageInfo((int(image_size[0]), int(image_size[1])),
-                     g.camera.K if g.source == "exif" else None, g.camera_id, g.warning)
 
 
 def group_key(info: ImageInfo) -> str:
@@ -99,8 +82,6 @@ def combine_focals(focals: Sequence[float]) -> tuple[float, float] | None:
 
 
 def _K_of(focal: float, size: tuple[int, int]) -> np.ndarray:
-    from vsmatch.intrinsics import centred_camera
-
     return centred_camera(focal, size).K
 
 
@@ -155,7 +136,6 @@ def self_calibrate(pool, layout: Layout, pairs: Sequence[BatchPair], base: Path,
 
     infos: ImageInfo of every usable image; failed: the images the feature stage could not use.
     """
-    from vsmatch.batch.stages import run_task
 
     old = read_cameras(layout) or {}
     old_images, old_groups = old.get("images", {}), old.get("groups", {})
@@ -200,8 +180,6 @@ def self_calibrate(pool, layout: Layout, pairs: Sequence[BatchPair], base: Path,
         entry: dict[str, Any] = {"members": sorted(names), "size": list(size),
                                  "pairs_tried": len(chosen[g]), "pairs_used": len(focals)}
         if got is None:
-            from vsmatch.intrinsics import PRIOR_FOCAL_FACTOR
-
             why = ("no pair of the run joins its images to one another or to an EXIF image"
                    if not chosen[g] else "no pair recovered it (forward motion or one plane?)")
             entry.update(source="prior", focal=PRIOR_FOCAL_FACTOR * max(size), spread=None,

@@ -8,7 +8,7 @@ is the one function both executors call:
 * ``("image", name)`` -> ``("image", (name, None | (reason, error type), None | ImageInfo))``:
   describe one image into the feature cache (OUT/features, or --cache-dir), so that every pair
   that needs it reads it from there; in a run without intrinsics also its size and EXIF camera
-  (``selfcal.ImageInfo``);
+  (``cameras.ImageInfo``);
 * ``("focal", BatchPair)`` -> ``("focal", {"pair", "focal0", "focal1", "error"})``: the focal
   lengths one pair estimates without K (self-calibration, ``selfcal``);
 * ``("pair", BatchPair)`` -> ``("pair", record)``: estimate one pair and write its result or
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from vsmatch.batch.cameras import Intrinsics, camera_signature
+from vsmatch.batch.cameras import Intrinsics, camera_signature, image_info
 from vsmatch.batch.pairing import BatchPair
 from vsmatch.batch.results import Layout, file_stamp, write_failure, write_result
 from vsmatch.batch.settings import BatchSettings
@@ -77,7 +77,6 @@ class BatchWorker:
     def extract(self, name: str) -> tuple[str, tuple[str, str] | None, Any]:
         """The feature stage of one image: its features into the cache ->
         (name, None or (reason, error type), its ImageInfo when the run self-calibrates)."""
-        from vsmatch.batch.selfcal import image_info
 
         try:
             feats = self.cache.get(self.root / name)

@@ -8,10 +8,12 @@ in eval mode.  See :class:`vsmatch.model.vsformer.VSFormer` for the input/output
     fusion.py    VSFusion / VSFusionLight
     context.py   ContextFormer: kNN graph, graph attention block, annular conv,
                  length-similarity attention, pruning, inlier predictor
-    vsformer.py  the whole network, its config, loading
+    vsformer.py  the whole network, its config
+    official.py  official checkpoints: key map, reading, conversion
+    loading.py   ``load``: vsmatch safetensors files and official checkpoints
 """
-from .vsformer import (DEFAULT_WEIGHTS, INJECT_KEYS, MIN_POINTS, VSFormer, VSFormerConfig, load,
-                       with_side_inputs)
+from .loading import DEFAULT_WEIGHTS, load
+from .vsformer import INJECT_KEYS, MIN_POINTS, VSFormer, VSFormerConfig, with_side_inputs
 
 __all__ = ["VSFormer", "VSFormerConfig", "load", "with_side_inputs", "DEFAULT_WEIGHTS", "INJECT_KEYS",
            "MIN_POINTS"]

@@ -1,4 +1,4 @@
-"""VSFormer, the whole network, and its configuration.
+"""VSFormer, the whole network, and its configuration (loading weights: ``loading.py``).
 
 Official ``VSFormer.forward`` (``models/vsformer.py:471-494``), layer by layer:
 
@@ -37,10 +37,9 @@ from .fusion import VSFusion, VSFusionLight
 from ..side import check_side_inputs
 from .visual import VCExtractor
 
-__all__ = ["VSFormerConfig", "VSFormer", "load", "with_side_inputs", "DEFAULT_WEIGHTS", "MIN_POINTS",
+__all__ = ["VSFormerConfig", "VSFormer", "build_from_state_dict", "with_side_inputs", "MIN_POINTS",
            "INJECT_KEYS", "POINT_SCALES", "extent_scale", "unscale_essential"]
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "vsformer_default.safetensors"
 MIN_POINTS = 16
 INJECT_KEYS = ("knn_it1", "idx_prune1", "knn_it2", "idx_prune2")
 VARIANTS = ("default", "light")
@@ -297,29 +296,7 @@ class VSFormer(FastModule):
         return out
 
 
-# ----------------------------------------------------------------------------- loading
-
-
-def read_safetensors(path: Path) -> tuple[dict[str, Tensor], dict[str, str]]:
-    """Tensors and metadata of a vsmatch safetensors file; WeightsError when unreadable."""
-    from safetensors import safe_open
-
-    try:
-        with safe_open(str(path), framework="pt", device="cpu") as fh:
-            meta = fh.metadata() or {}
-            tensors = {k: fh.get_tensor(k) for k in fh.keys()}
-    except Exception as exc:  # safetensors raises several types for truncated/garbage files
-        raise WeightsError(f"cannot read weights {path}: {exc}".splitlines()[0]) from None
-    return tensors, meta
-
-
-def config_from_metadata(meta: dict[str, str], path: Path | str = "") -> VSFormerConfig:
-    try:
-        if "config" in meta:
-            return VSFormerConfig.from_dict(json.loads(meta["config"]))
-        return VSFormerConfig(variant=meta.get("variant", "default"))
-    except (ValueError, TypeError) as exc:
-        raise WeightsError(f"bad config in weights metadata of {path}: {exc}") from None
+# ----------------------------------------------------------------------------- weights
 
 
 def build_from_state_dict(
@@ -350,35 +327,6 @@ def build_from_state_dict(
     net.load_state_dict({k: tensors[k].to(v.dtype).contiguous() for k, v in own.items()}, strict=True,
                         assign=True)
     return net
-
-
-def load(path: str | Path = "default", device: str | torch.device = "cpu") -> VSFormer:
-    """The network with weights, in eval mode.
-
-    path: "default" (``vsmatch/weights/vsformer_default.safetensors``), a vsmatch
-    ``.safetensors`` file (variant and config from its metadata), or an official ``.pth``
-    checkpoint (converted in memory by :mod:`vsmatch.model.official`, ``torch.load(weights_only=True)``).
-    Raises WeightsError with a one-line message for a missing or unusable file.
-    """
-    if str(path) == "default":
-        p = DEFAULT_WEIGHTS
-        if not p.is_file():
-            raise WeightsError(
-                f"default VSFormer weights not found at {p}; train them (vsmatch train) or "
-                "convert an official checkpoint (python -m weights_tools convert ...) and pass its path"
-            )
-    else:
-        p = Path(path)
-        if not p.is_file():
-            raise WeightsError(f"weights file not found: {p}")
-    if p.suffix in (".pth", ".pt", ".tar", ".ckpt"):
-        from .official import load_official
-
-        net = load_official(p)
-    else:
-        tensors, meta = read_safetensors(p)
-        net = build_from_state_dict(tensors, config_from_metadata(meta, p), p)
-    return net.to(device).eval()
 
 
 def with_side_inputs(net: VSFormer, side_inputs: tuple[str, ...] | list[str]) -> VSFormer:

@@ -21,7 +21,8 @@ from typing import Protocol
 
 import numpy as np
 
-from vsmatch.errors import InputError, VsmatchError, WeightsError
+from vsmatch.errors import InputError, TooFewMatchesError, VsmatchError, WeightsError
+from vsmatch.runtime.precision import PRECISIONS, weights_digest  # noqa: F401 - weights_digest re-exported
 
 BACKENDS = ("auto", "torch", "onnx")
 DEVICES = ("cpu", "cuda")
@@ -69,16 +70,29 @@ def with_side(xn: np.ndarray, side: np.ndarray | None, side_inputs: tuple[str, .
     return np.ascontiguousarray(np.concatenate([xn, side], axis=1), dtype=np.float32)
 
 
-def weights_digest(path) -> str:
-    """SHA-256 (hex) of a weights file: what export metadata, conversion metadata and the
-    precision check records identify weights by."""
-    import hashlib
+#: The network's image input, (3, H, W) RGB 0-255 (features.model_image).
+MODEL_IMAGE_SHAPE = (3, 120, 160)
 
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+
+def checked_input(xn: np.ndarray, img0: np.ndarray, img1: np.ndarray, min_points: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pruner's inputs as float32 arrays, checked the same way for every backend:
+    InputError for a bad shape or non-finite coordinates, TooFewMatchesError under
+    ``min_points`` correspondences."""
+    xn = np.asarray(xn, np.float32)
+    if xn.ndim != 2 or xn.shape[1] != 4:
+        raise InputError(f"pruner input must be (N, 4) normalised correspondences, got {xn.shape}")
+    if xn.shape[0] < min_points:
+        raise TooFewMatchesError(f"VSFormer needs at least {min_points} correspondences, got {xn.shape[0]}")
+    if not np.isfinite(xn).all():
+        raise InputError("pruner input holds NaN or infinite coordinates")
+    imgs = []
+    for i, img in enumerate((img0, img1)):
+        a = np.asarray(img, np.float32)
+        if a.shape != MODEL_IMAGE_SHAPE:
+            raise InputError(f"model image {i} must be (3, 120, 160) RGB 0-255, got {a.shape}")
+        imgs.append(a)
+    return xn, imgs[0], imgs[1]
 
 
 def _load(module: str, name: str):
@@ -129,8 +143,6 @@ def get_pruner(backend: str = "auto", weights: str = "default", device: str = "c
     backend "auto": :func:`choose_backend`; ``.safetensors`` weights chosen for onnx run as
     ``OnnxPruner(WEIGHTLESS_GRAPH, weights=...)``, and under torch when they do not fit it.
     """
-    from vsmatch.runtime.precision import PRECISIONS
-
     if precision not in PRECISIONS:
         raise VsmatchError(f"unknown precision {precision!r}; choose from {', '.join(PRECISIONS)}")
     if backend not in BACKENDS:

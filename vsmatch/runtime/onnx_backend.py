@@ -31,9 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from vsmatch.errors import InputError, TooFewMatchesError, VsmatchError, WeightsError
+from vsmatch.errors import VsmatchError, WeightsError
 from vsmatch.geometry import epipolar_distance
-from vsmatch.runtime import PrunerOutput, with_side
+from vsmatch.runtime import PrunerOutput, checked_input, with_side
 
 __all__ = ["OnnxPruner", "GRAPH_INPUTS", "REQUIRED_OUTPUTS", "WEIGHTLESS_GRAPH", "fill_weightless",
            "optimised_graph_dir"]
@@ -285,22 +285,10 @@ class OnnxPruner:
 
     def __call__(self, xn: np.ndarray, img0: np.ndarray, img1: np.ndarray,
                  side: np.ndarray | None = None) -> PrunerOutput:
-        xn = np.asarray(xn, np.float32)
-        if xn.ndim != 2 or xn.shape[1] != 4:
-            raise InputError(f"pruner input must be (N, 4) normalised correspondences, got {xn.shape}")
+        xn, img0, img1 = checked_input(xn, img0, img1, self.min_points)
         n = xn.shape[0]
-        if n < self.min_points:
-            raise TooFewMatchesError(f"VSFormer needs at least {self.min_points} correspondences, got {n}")
-        if not np.isfinite(xn).all():
-            raise InputError("pruner input holds NaN or infinite coordinates")
         xs = with_side(xn, side, self.side_inputs)
-        imgs = []
-        for i, img in enumerate((img0, img1)):
-            a = np.asarray(img, np.float32)
-            if a.shape != GRAPH_INPUTS["image0"][1][1:]:
-                raise InputError(f"model image {i} must be (3, 120, 160) RGB 0-255, got {a.shape}")
-            imgs.append(a[None])
-        r = self.run_graph(xs[None], imgs[0], imgs[1])
+        r = self.run_graph(xs[None], img0[None], img1[None])
         E = np.asarray(r["E"], np.float64).reshape(3, 3)
         # float64 from E, as the torch backend does (the graph's own float32 epi agrees to
         # float32 rounding; the export check compares the two).

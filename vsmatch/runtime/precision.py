@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
 import json
 import os
 from dataclasses import dataclass
@@ -103,7 +104,14 @@ def bf16_hardware(flags: frozenset[str] | None = None) -> bool:
     return any(f in flags for f in BF16_FLAGS)
 
 
-from vsmatch.runtime import weights_digest  # noqa: E402 - re-exported (the check records' key)
+def weights_digest(path) -> str:
+    """SHA-256 (hex) of a weights file: what export metadata, conversion metadata and the
+    precision check records identify weights by."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def _read_checks(path: Path = CHECKS_FILE) -> dict:

@@ -6,8 +6,8 @@ import torch
 
 from vsmatch.errors import VsmatchError
 from vsmatch.geometry import symmetric_epipolar_distance
-from vsmatch.model import DEFAULT_WEIGHTS, VSFormer, load
-from vsmatch.runtime import PrunerOutput, with_side
+from vsmatch.model import DEFAULT_WEIGHTS, MIN_POINTS, VSFormer, load
+from vsmatch.runtime import PrunerOutput, checked_input, with_side
 from vsmatch.runtime.precision import autocast_context, resolve_precision
 
 __all__ = ["TorchPruner", "scores_from_output", "tune_malloc"]
@@ -96,9 +96,7 @@ class TorchPruner:
 
     def __call__(self, xn: np.ndarray, img0: np.ndarray, img1: np.ndarray,
                  side: np.ndarray | None = None) -> PrunerOutput:
-        xn = np.asarray(xn, np.float32)
-        if xn.ndim != 2 or xn.shape[1] != 4:
-            raise VsmatchError(f"pruner input must be (N, 4) normalised correspondences, got {xn.shape}")
+        xn, img0, img1 = checked_input(xn, img0, img1, MIN_POINTS)
         n = xn.shape[0]
         xs = with_side(xn, side, self.side_inputs)
         x = torch.from_numpy(np.ascontiguousarray(xs)).to(self.device).view(1, 1, n, xs.shape[1])

@@ -600,7 +600,7 @@ class Trainer:
             self.lr_warm_from = None if warm is None or int(warm) < 0 else int(warm)
             _set_rng_state(st["rng"])
         elif resume_from:
-            from vsmatch.model.vsformer import read_safetensors
+            from vsmatch.model.loading import read_safetensors
 
             tensors, meta = read_safetensors(Path(resume_from))
             if meta.get("format") != SNAPSHOT_FORMAT:

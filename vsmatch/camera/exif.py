@@ -1,8 +1,6 @@
-"""Intrinsics when no file gives them: from EXIF, from a prior, and the focal length from the pair.
+"""Intrinsics of one image before the pair is seen: from its EXIF (Pillow), else a prior.
 
-The pieces, each usable on its own (the pipeline, ``vsmatch eval`` and batch use them):
-
-* :func:`exif_intrinsics` / :func:`camera_from_exif`: K from an image's EXIF (Pillow):
+* :func:`exif_intrinsics` / :func:`camera_from_exif`: K from an image's EXIF:
   ``FocalLengthIn35mmFilm`` (CIPA's definition, on the diagonal:
   ``f_px = f35 · hypot(w, h) / hypot(36, 24)``; for a 3:2 image that is ``f35 / 36 · max(w, h)``),
   else ``FocalLength`` with ``FocalPlaneXResolution`` / ``FocalPlaneYResolution`` /
@@ -11,12 +9,8 @@ The pieces, each usable on its own (the pipeline, ``vsmatch eval`` and batch use
   OpenCV's pixel convention. ``cv2.imread`` applies the EXIF orientation to the pixels, so a
   transposing orientation (5-8) swaps fx and fy too.
 * :func:`prior_camera`: COLMAP's prior, ``f = 1.2 · max(w, h)``, principal point at the centre.
-* :func:`estimate_focals`: the focal length(s) from matched pixels: PoseLib's
-  ``estimate_shared_focal_relative_pose`` when both images come from one camera,
-  ``estimate_fundamental`` + ``focals_from_fundamental_iterative`` when they do not, and a 1-D
-  search on the essential-matrix constraint when one of the two focal lengths is known. It says
-  when the focal length is not recoverable (one plane / pure rotation, a flat cost profile as in
-  forward motion or optical axes that meet, an implausible value) instead of returning a number.
+* :func:`guess_camera`: the camera a first pass uses (``CameraGuess``); the focal length from
+  the pair is :mod:`vsmatch.camera.selfcal`'s.
 
 Sources of a camera (``SOURCES``): ``file`` (--K / a Camera / an array), ``exif``, ``estimated``
 (from the pair), ``prior`` (1.2 · max(w, h), used when nothing else worked).
@@ -28,21 +22,14 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
-import numpy as np
-
-from vsmatch.camera import Camera, make_K
+from vsmatch.camera.types import Camera, make_K
 from vsmatch.errors import ImageError
-from vsmatch.geometry import sampson_sq
 
 SOURCES = ("file", "exif", "estimated", "prior")
 PRIOR_FOCAL_FACTOR = 1.2  # COLMAP's default focal length prior, times max(w, h)
 # Focal lengths, as a multiple of max(w, h), that a real camera has: 0.25 is a 9 mm (35 mm
 # equivalent) ultra-wide, 20 a 720 mm telephoto. EXIF outside this range is refused.
 EXIF_FOCAL_RANGE = (0.25, 20.0)
-# An estimate outside this range is a failed estimate (the solvers return such values on
-# degenerate input), not a lens: 0.3 ≈ 11 mm, 6 ≈ 216 mm (35 mm equivalent).
-ESTIMATED_FOCAL_RANGE = (0.3, 6.0)
 DIAGONAL_35MM = math.hypot(36.0, 24.0)  # 43.27 mm
 # Relative uncertainty assumed for FocalLength x FocalPlaneXResolution (the focal length is
 # written to 0.1 mm or so, the focal-plane resolution is often rounded by the maker).
@@ -259,221 +246,6 @@ def centred_camera(focal: float, image_size: tuple[int, int]) -> Camera:
     return Camera(make_K(focal, focal, (w - 1) / 2.0, (h - 1) / 2.0), None, w, h)
 
 
-# ----------------------------------------------------------------------------- the pair
-
-
-@dataclass
-class FocalEstimate:
-    """The focal lengths of a pair (pixels; None for an image whose focal was given).
-
-    ok: False when the focal length is not recoverable (``reason`` says why); method:
-    'shared_focal', 'fundamental' or 'one_focal'; num_inliers: matches that support it.
-    """
-
-    focal0: float | None
-    focal1: float | None
-    ok: bool
-    reason: str | None
-    method: str
-    num_inliers: int = 0
-
-
-def _pp(size: tuple[int, int]) -> np.ndarray:
-    return np.array([(size[0] - 1) / 2.0, (size[1] - 1) / 2.0], dtype=np.float64)
-
-
-def _K(f: float, size: tuple[int, int]) -> np.ndarray:
-    c = _pp(size)
-    return make_K(f, f, c[0], c[1])
-
-
-def fundamental_from_essential(E: np.ndarray, K0: np.ndarray, K1: np.ndarray) -> np.ndarray:
-    """F = K1⁻ᵀ E K0⁻¹ (x1ᵀ F x0 = 0 in pixels), scaled to unit Frobenius norm."""
-    F = np.linalg.inv(K1).T @ np.asarray(E, np.float64).reshape(3, 3) @ np.linalg.inv(K0)
-    n = np.linalg.norm(F)
-    return F / n if n > 0 and np.isfinite(n) else F
-
-
-def _profile_cost(p0, p1, R, t, f0, f1, size0, size1) -> float:
-    """Robust calibrated cost (truncated Sampson, px²) of the matches at focal lengths f0, f1,
-    the pose refined for them (PoseLib), starting from R, t."""
-    import poselib
-
-    def cam(f, size):
-        c = _pp(size)
-        return {"model": "SIMPLE_PINHOLE", "width": int(size[0]), "height": int(size[1]),
-                "params": [float(f), float(c[0]), float(c[1])]}
-
-    pose = poselib.CameraPose()
-    pose.R, pose.t = np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3)
-    pose, _ = poselib.refine_relative_pose(p0, p1, pose, cam(f0, size0), cam(f1, size1),
-                                           {"max_iterations": 50})
-    tx = np.array([[0, -pose.t[2], pose.t[1]], [pose.t[2], 0, -pose.t[0]], [-pose.t[1], pose.t[0], 0]])
-    F = np.linalg.inv(_K(f1, size1)).T @ (tx @ pose.R) @ np.linalg.inv(_K(f0, size0))
-    return float(np.sum(sampson_sq(F, p0, p1)))
-
-
-def _homography_explains(p0, p1, threshold: float) -> bool:
-    """True when one homography fits (nearly) every match: one plane, or a pure rotation."""
-    if len(p0) < 8:
-        return True
-    H, mask = cv2.findHomography(p0.astype(np.float64), p1.astype(np.float64), cv2.USAC_MAGSAC,
-                                 threshold)
-    if H is None or mask is None:
-        return False
-    return float(mask.mean()) > 0.9
-
-
-# Profile test: the focal length is "recoverable" when the calibrated cost, the pose refined for
-# each focal length, rises clearly when the focal length is off by this factor...
-PROFILE_FACTOR = 1.5
-# ...by more than this many times the per-match noise (chi-square units: 9 = three sigmas).
-PROFILE_MIN_RISE = 9.0
-
-
-def _check_profile(p0, p1, R, t, f0, f1, size0, size1, unknown: tuple[bool, bool]) -> str | None:
-    """None when the cost curve has a clear minimum at the estimate, else the reason it is flat."""
-    base = _profile_cost(p0, p1, R, t, f0, f1, size0, size1)
-    sigma2 = max(base / max(len(p0) - 6, 1), 1e-6)
-    scalings = []
-    if unknown[0] and unknown[1] and f0 == f1:
-        scalings = [(s, s) for s in (1 / PROFILE_FACTOR, PROFILE_FACTOR)]
-    else:
-        for which in (0, 1):
-            if unknown[which]:
-                scalings += [((s, 1.0) if which == 0 else (1.0, s))
-                             for s in (1 / PROFILE_FACTOR, PROFILE_FACTOR)]
-    for s0, s1 in scalings:
-        rise = (_profile_cost(p0, p1, R, t, f0 * s0, f1 * s1, size0, size1) - base) / sigma2
-        if rise < PROFILE_MIN_RISE:
-            return ("the matches fit a focal length {:.0f}% {} as well (flat cost: forward or "
-                    "sideways motion with parallel optical axes, or optical axes that meet)").format(
-                        100 * abs(max(s0, s1, 1 / min(s0, s1)) - 1),
-                        "larger" if max(s0, s1) > 1 else "smaller")
-    return None
-
-
-def _pose_from_F(F, p0, p1, f0, f1, size0, size1):
-    from vsmatch.geometry import pose_from_essential
-
-    K0, K1 = _K(f0, size0), _K(f1, size1)
-    E = K1.T @ F @ K0
-    x0 = (p0 - _pp(size0)) / f0
-    x1 = (p1 - _pp(size1)) / f1
-    R, t, _ = pose_from_essential(E, x0, x1)
-    return R, t
-
-
-def _one_focal(F: np.ndarray, known: float, unknown_index: int, size0, size1) -> float:
-    """The unknown focal length given F and the other one: the f whose E = K1ᵀ F K0 has two
-    equal singular values (log grid over the plausible range, then golden-section refinement)."""
-    m = max(size0[0], size0[1]) if unknown_index == 0 else max(size1[0], size1[1])
-
-    def cost(log_f: float) -> float:
-        f = math.exp(log_f)
-        f0, f1 = (f, known) if unknown_index == 0 else (known, f)
-        s = np.linalg.svd(_K(f1, size1).T @ F @ _K(f0, size0), compute_uv=False)
-        return float((s[0] - s[1]) / max(s[0] + s[1], 1e-300))
-
-    grid = np.linspace(math.log(0.1 * m), math.log(20 * m), 300)
-    vals = [cost(g) for g in grid]
-    i = int(np.argmin(vals))
-    a, b = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
-    g = (math.sqrt(5) - 1) / 2
-    for _ in range(60):
-        c, d = b - g * (b - a), a + g * (b - a)
-        if cost(c) < cost(d):
-            b = d
-        else:
-            a = c
-    return math.exp(0.5 * (a + b))
-
-
-def estimate_focals(
-    p0: np.ndarray,
-    p1: np.ndarray,
-    size0: tuple[int, int],
-    size1: tuple[int, int],
-    known0: float | None = None,
-    known1: float | None = None,
-    shared: bool = False,
-    threshold: float = 1.0,
-) -> FocalEstimate:
-    """Focal lengths (pixels) of the images whose focal is unknown, principal points at the centre.
-
-    p0, p1: (N, 2) matched pixels (the matches the pruning kept, outliers allowed: each solver
-    runs PoseLib's LO-RANSAC); size0, size1: (w, h); known0/known1: a focal length that is
-    given (None: unknown); shared: both unknown and one camera (same size, same EXIF camera),
-    solved with one focal. threshold: inlier threshold in pixels. Never raises for geometry:
-    returns ok=False with the reason when the focal length is not recoverable.
-    """
-    import poselib
-
-    p0 = np.asarray(p0, np.float64).reshape(-1, 2)
-    p1 = np.asarray(p1, np.float64).reshape(-1, 2)
-    unknown = (known0 is None, known1 is None)
-    method = "shared_focal" if shared and all(unknown) else (
-        "fundamental" if all(unknown) else "one_focal")
-
-    def fail(reason: str, n: int = 0) -> FocalEstimate:
-        return FocalEstimate(None, None, False, reason, method, n)
-
-    if not any(unknown):
-        return FocalEstimate(None, None, True, None, "none", len(p0))
-    if shared and size0 != size1:
-        raise ValueError("a shared focal length needs two images of the same size")
-    need = 7 if method != "shared_focal" else 6
-    if len(p0) < 2 * need:
-        return fail(f"only {len(p0)} matches to estimate the focal length from")
-    ransac = {"max_epipolar_error": float(threshold), "max_iterations": 10000}
-    if method == "shared_focal":
-        pair, info = poselib.estimate_shared_focal_relative_pose(p0, p1, _pp(size0), ransac, {})
-        f = float(pair.camera1.focal())
-        f0 = f1 = f
-        R, t = np.asarray(pair.pose.R), np.asarray(pair.pose.t)
-        inl = np.asarray(info.get("inliers", []), bool)
-    else:
-        F, info = poselib.estimate_fundamental(p0, p1, ransac, {})
-        inl = np.asarray(info.get("inliers", []), bool)
-        if len(inl) != len(p0) or inl.sum() < 2 * need:
-            return fail("too few matches fit one fundamental matrix", int(inl.sum()))
-        if method == "fundamental":
-            prior0 = PRIOR_FOCAL_FACTOR * max(size0)
-            prior1 = PRIOR_FOCAL_FACTOR * max(size1)
-            c0 = {"model": "SIMPLE_PINHOLE", "width": size0[0], "height": size0[1],
-                  "params": [prior0, *_pp(size0)]}
-            c1 = {"model": "SIMPLE_PINHOLE", "width": size1[0], "height": size1[1],
-                  "params": [prior1, *_pp(size1)]}
-            cam0, cam1, _ = poselib.focals_from_fundamental_iterative(F, c0, c1)
-            f0, f1 = float(cam0.focal()), float(cam1.focal())
-        elif known0 is None:
-            f1 = float(known1)
-            f0 = _one_focal(F, f1, 0, size0, size1)
-        else:
-            f0 = float(known0)
-            f1 = _one_focal(F, f0, 1, size0, size1)
-        if not (np.isfinite(f0) and np.isfinite(f1) and f0 > 0 and f1 > 0):
-            return fail("the fundamental matrix gives no real focal length", int(inl.sum()))
-        R, t = _pose_from_F(F, p0[inl], p1[inl], f0, f1, size0, size1)
-    n_inl = int(inl.sum()) if len(inl) == len(p0) else 0
-    if n_inl < 2 * need:
-        return fail(f"only {n_inl} matches support the focal length estimate", n_inl)
-    lo, hi = ESTIMATED_FOCAL_RANGE
-    for which, f, size in ((0, f0, size0), (1, f1, size1)):
-        if unknown[which] and not (np.isfinite(f) and lo <= f / max(size) <= hi):
-            return fail(f"implausible focal length {f:.4g} px for image {which} "
-                        f"({f / max(size):.3g} x max(w, h), outside {lo:g}-{hi:g})", n_inl)
-    q0, q1 = p0[inl], p1[inl]
-    if _homography_explains(q0, q1, threshold):
-        return fail("the matches fit one homography (one plane, or a rotation without "
-                    "translation): the focal length is not determined", n_inl)
-    flat = _check_profile(q0, q1, R, t, f0, f1, size0, size1, unknown)
-    if flat is not None:
-        return fail(flat, n_inl)
-    return FocalEstimate(f0 if unknown[0] else None, f1 if unknown[1] else None, True, None,
-                         method, n_inl)
-
-
 # ----------------------------------------------------------------------------- per image
 
 
@@ -518,43 +290,3 @@ def guess_camera(image, image_size: tuple[int, int], use_exif: bool = True) -> C
         return CameraGuess(prior_camera(size), "prior", camera_id, warning)
     return CameraGuess(prior_camera(size), "prior")
 
-
-def same_camera(g0: CameraGuess, g1: CameraGuess) -> bool:
-    """Both images look like one camera, so one focal length is estimated for both: both
-    without a focal length, same size and same EXIF camera (or neither has one); or both from
-    EXIF with the same camera, size and K."""
-    if g0.size != g1.size or g0.camera_id != g1.camera_id or g0.source != g1.source:
-        return False
-    if g0.source == "prior":
-        return True
-    return g0.source == "exif" and np.array_equal(g0.camera.K, g1.camera.K)
-
-
-def jpeg_with_exif(jpeg: bytes, focal_35mm: int | None = None, make: str | None = None,
-                   model: str | None = None, extra: dict[int, object] | None = None,
-                   orientation: int | None = None) -> bytes:
-    """The JPEG bytes with an EXIF APP1 segment put in after SOI, pixels untouched.
-
-    For tests and evaluations (EXIF from a known focal length); ``extra`` maps EXIF sub-IFD
-    tags to values. An existing EXIF segment stays after the new one (readers take the first).
-    """
-    from PIL import Image
-
-    if jpeg[:2] != b"\xff\xd8":
-        raise ValueError("not a JPEG (no SOI marker)")
-    exif = Image.Exif()
-    if make:
-        exif[_TAG_MAKE] = make
-    if model:
-        exif[_TAG_MODEL] = model
-    if orientation is not None:
-        exif[_TAG_ORIENTATION] = int(orientation)
-    sub = exif.get_ifd(_IFD_EXIF)
-    if focal_35mm is not None:
-        sub[_TAG_FOCAL35] = int(focal_35mm)
-    for tag, value in (extra or {}).items():
-        sub[tag] = value
-    payload = exif.tobytes()
-    if len(payload) + 2 > 0xFFFF:
-        raise ValueError("EXIF block too large for one APP1 segment")
-    return jpeg[:2] + b"\xff\xe1" + (len(payload) + 2).to_bytes(2, "big") + payload + jpeg[2:]
