@@ -33,7 +33,7 @@ import numpy as np
 
 from vsmatch.errors import VsmatchError, WeightsError
 from vsmatch.geometry import epipolar_distance
-from vsmatch.runtime import PrunerOutput, checked_input, with_side
+from vsmatch.runtime.base import PrunerOutput, checked_input, with_side
 
 __all__ = ["OnnxPruner", "GRAPH_INPUTS", "REQUIRED_OUTPUTS", "WEIGHTLESS_GRAPH", "fill_weightless",
            "optimised_graph_dir"]
@@ -68,7 +68,7 @@ def _optimised_graph_path(files: list[Path], ort_version: str) -> Path | None:
     folder = optimised_graph_dir()
     if folder is None:
         return None
-    from vsmatch.runtime import weights_digest
+    from vsmatch.runtime.precision import weights_digest
     from vsmatch.runtime.precision import cpu_description, cpu_flags
 
     digests = "|".join(weights_digest(f) for f in files)
@@ -88,7 +88,7 @@ def fill_weightless(graph: str | os.PathLike, weights: str | os.PathLike) -> byt
     from onnx import numpy_helper
     from safetensors import safe_open
 
-    from vsmatch.runtime import weights_digest
+    from vsmatch.runtime.precision import weights_digest
 
     graph, weights = Path(graph), Path(weights)
     try:

@@ -7,7 +7,7 @@ import torch
 from vsmatch.errors import VsmatchError
 from vsmatch.geometry import symmetric_epipolar_distance
 from vsmatch.model import DEFAULT_WEIGHTS, MIN_POINTS, VSFormer, load
-from vsmatch.runtime import PrunerOutput, checked_input, with_side
+from vsmatch.runtime.base import PrunerOutput, checked_input, with_side
 from vsmatch.runtime.precision import autocast_context, resolve_precision
 
 __all__ = ["TorchPruner", "scores_from_output", "tune_malloc"]
