@@ -54,6 +54,12 @@ class PartialFailure(VsmatchError):
     exit_code = 4
 
 
+class Interrupted(VsmatchError):
+    """Ctrl-C (or SIGTERM) stopped a resumable command after saving its state; rerun it."""
+
+    exit_code = 130  # the shell's code for a process ended by SIGINT
+
+
 class FileSystemError(VsmatchError):
     """The operating system refused a read or write (disk full, permission denied, ...)."""
 

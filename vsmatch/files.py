@@ -13,7 +13,18 @@ from pathlib import Path
 
 from vsmatch.errors import VsmatchError
 
-__all__ = ["write_bytes_atomic", "current_umask"]
+__all__ = ["write_bytes_atomic", "current_umask", "user_cache_dir"]
+
+
+def user_cache_dir(sub: str) -> Path | None:
+    """vsmatch's per-user cache folder ``sub`` (optimised ONNX graphs, adapt's replay set):
+    ``$VSMATCH_CACHE_DIR/sub`` when that is set (set empty: no cache, None), else
+    ``$XDG_CACHE_HOME/vsmatch/sub``, else ``~/.cache/vsmatch/sub``."""
+    root = os.environ.get("VSMATCH_CACHE_DIR")
+    if root is not None:
+        return Path(root) / sub if root else None
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "vsmatch" / sub
 
 
 def current_umask() -> int:

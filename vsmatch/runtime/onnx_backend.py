@@ -55,11 +55,9 @@ WEIGHTLESS_GRAPH = Path(__file__).resolve().parent.parent / "weights" / "vsforme
 def optimised_graph_dir() -> Path | None:
     """Where optimised graphs are kept: ``$VSMATCH_CACHE_DIR/onnx`` when that is set (set
     empty: no cache), else ``$XDG_CACHE_HOME/vsmatch/onnx``, else ``~/.cache/vsmatch/onnx``."""
-    root = os.environ.get("VSMATCH_CACHE_DIR")
-    if root is not None:
-        return Path(root) / "onnx" if root else None
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    return (Path(xdg) if xdg else Path.home() / ".cache") / "vsmatch" / "onnx"
+    from vsmatch.files import user_cache_dir
+
+    return user_cache_dir("onnx")
 
 
 def _optimised_graph_path(files: list[Path], ort_version: str) -> Path | None:

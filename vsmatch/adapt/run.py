@@ -1,0 +1,232 @@
+"""``vsmatch adapt``: the stages chained, each kept in DIR and skipped when it is complete.
+
+DIR/adapt.json     the settings (a rerun with other settings is refused; --minutes may grow)
+DIR/reconstruction ``vsmatch reconstruct`` (stage 1, :mod:`.reconstruct`)
+DIR/pairs          pairs files with pseudo ground truth, train.h5 / val.h5 (stage 2, :mod:`.pairs`)
+DIR/eval           before.json, after.json: ``vsmatch eval`` reports (:mod:`.report`)
+DIR/train          the trainer's state, logs and best.safetensors (stage 3, :mod:`.finetune`)
+DIR/weights.safetensors, DIR/report.json, DIR/report.md, DIR/timings.json
+"""
+from __future__ import annotations
+
+import json
+import time
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from vsmatch.errors import InputError, Interrupted
+
+from . import finetune, pairs, reconstruct, report
+
+VERSION = 1
+# --minutes: the fine-tuning budget, training and validation together (docs/adapt.md has the
+# stage times this was derived from: a 25-photo folder in about 20 minutes on 2 cores).
+MINUTES = 12.0
+WORKERS = 2
+
+
+@dataclass
+class AdaptSettings:
+    """Everything that decides what DIR holds; ``minutes`` and ``workers`` may change on a rerun."""
+
+    photos: str
+    k_file: str | None = None
+    weights: str = "default"
+    holdout: float = pairs.HOLDOUT
+    seed: int = pairs.SEED
+    max_size: int = 2048
+    replay: str = finetune.REPLAY
+    minutes: float = MINUTES
+    workers: int = WORKERS
+
+
+_MAY_CHANGE = ("minutes", "workers")
+
+
+def _check_settings(out: Path, s: AdaptSettings) -> None:
+    from vsmatch.files import write_bytes_atomic
+
+    path = out / "adapt.json"
+    new = {"version": VERSION, **asdict(s)}
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise InputError(f"cannot read {path}: {exc}") from None
+        diff = [k for k in new if k not in _MAY_CHANGE and old.get(k) != new[k]]
+        if diff:
+            k = diff[0]
+            raise InputError(f"{out} holds an adaptation made with other settings ({k} "
+                             f"{old.get(k)!r}, now {new[k]!r}): use another --out, or the same "
+                             "settings to resume")
+    write_bytes_atomic(path, (json.dumps(new, indent=1) + "\n").encode())
+
+
+class _Stages:
+    """Stage bookkeeping: wall time per stage in DIR/timings.json (a skipped stage keeps the
+    time of the run that made it), one line per stage on the console."""
+
+    def __init__(self, out: Path, console) -> None:
+        self.path = out / "timings.json"
+        self.console = console
+        try:
+            self.timings: dict[str, float] = json.loads(self.path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            self.timings = {}
+
+    def say(self, msg: str) -> None:
+        if self.console is not None:
+            self.console.print(msg)
+
+    @contextmanager
+    def run(self, name: str, done: bool = False):
+        from vsmatch.files import write_bytes_atomic
+
+        if done:
+            self.say(f"[dim]{name}: done before, kept[/]")
+            yield
+            return
+        self.say(f"[bold]{name}[/]")
+        t0 = time.perf_counter()
+        yield
+        self.timings[name] = time.perf_counter() - t0
+        write_bytes_atomic(self.path, (json.dumps(self.timings, indent=1) + "\n").encode())
+
+
+def _label_progress(enabled: bool, console):
+    """A rich bar for callbacks ``(label, done, total)``, and the callback."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TimeRemainingColumn(), console=console, disable=not enabled)
+    tasks: dict[str, Any] = {}
+
+    def cb(label: str, i: int, n: int) -> None:
+        if label not in tasks:
+            tasks[label] = bar.add_task(label, total=n)
+        bar.update(tasks[label], completed=i, total=n)
+
+    return bar, cb
+
+
+def adapt(photos: str | Path, out: str | Path, settings: AdaptSettings | None = None, *,
+          progress: bool = False, console=None) -> dict[str, Any]:
+    """Run (or resume) every stage; returns the report (DIR/report.json)."""
+    try:
+        return _adapt(Path(photos), Path(out), settings or AdaptSettings(str(photos)), progress, console)
+    except KeyboardInterrupt:
+        raise Interrupted(f"interrupted; what is finished is kept in {out}: rerun the same "
+                          "command to continue") from None
+
+
+def _adapt(photos: Path, out: Path, s: AdaptSettings, progress: bool, console) -> dict[str, Any]:
+    from vsmatch.model import load
+
+    if not photos.is_dir():
+        raise InputError(f"PHOTOS must be a folder of photos: {photos}")
+    if not 0.0 < s.holdout < 1.0:
+        raise InputError(f"--holdout must be a fraction between 0 and 1, got {s.holdout}")
+    if not s.minutes > 0:
+        raise InputError(f"--minutes must be positive, got {s.minutes}")
+    if s.workers < 1:
+        raise InputError(f"--workers must be >= 1, got {s.workers}")
+    if s.k_file is not None and not Path(s.k_file).is_file():
+        raise InputError(f"--K file not found: {s.k_file}")
+    n_synth, replay_caches = finetune.parse_replay(s.replay)
+    start = load(s.weights)  # a bad --weights fails now, not after the reconstruction
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out exists and is not a folder: {out}")
+    out.mkdir(parents=True, exist_ok=True)
+    s = AdaptSettings(**{**asdict(s), "photos": str(photos.resolve()),
+                         "k_file": None if s.k_file is None else str(Path(s.k_file).resolve()),
+                         "weights": s.weights if s.weights == "default" else str(Path(s.weights).resolve())})
+    _check_settings(out, s)
+    st = _Stages(out, console)
+    rec_dir, pairs_dir, eval_dir, train_dir = (out / d for d in ("reconstruction", "pairs", "eval", "train"))
+    features = rec_dir / "batch" / "features"  # the reconstruction's SIFT-2000 (same front end)
+
+    with st.run("reconstruct", done=reconstruct.finished(rec_dir) is not None):
+        summary = reconstruct.reconstruct_photos(photos, rec_dir, k_file=s.k_file, max_size=s.max_size,
+                                                 workers=s.workers, progress=progress, console=console)
+    for name, why in summary.get("left_out", {}).items():
+        st.say(f"[yellow]warning:[/] {name} left out: {why}")
+
+    done_pairs = _read_json(pairs_dir / "done.json")
+    with st.run("pairs", done=done_pairs is not None):
+        if done_pairs is None:
+            bar, cb = _label_progress(progress, console)
+            with bar:
+                res = pairs.make_pairs(rec_dir / "sparse" / "0", photos, pairs_dir, holdout=s.holdout,
+                                       seed=s.seed, max_size=s.max_size, feature_cache=features,
+                                       progress=cb)
+            done_pairs = res.as_dict()
+            _write_json(pairs_dir / "done.json", done_pairs)
+    st.say(f"{len(reconstruct.registered(summary))} images registered, {len(done_pairs['held_out'])} "
+           f"held out; pairs: {done_pairs['train_pairs']} training, {done_pairs['val_pairs']} validation")
+
+    replay_files = list(replay_caches)
+    if n_synth:
+        rendered = all(p.is_file() for _, _, p in finetune.replay_paths(n_synth, out / "replay"))
+        with st.run("replay set", done=rendered):
+            bar, cb = _label_progress(progress, console)
+            with bar:
+                replay_files += finetune.synthetic_replay(n_synth, out / "replay", s.workers, cb)
+
+    common = dict(max_size=s.max_size, cache_dir=features, threads=s.workers, progress=progress,
+                  console=console)
+    val_pairs, cameras = pairs_dir / "val_pairs.txt", Path(done_pairs["cameras"])
+    eval_dir.mkdir(exist_ok=True)
+    with st.run("evaluate before", done=(eval_dir / "before.json").is_file()):
+        before = report.evaluate(val_pairs, photos, cameras, [report.DEFAULT_METHOD, *report.classic_methods()],
+                                 s.weights, eval_dir / "before.json", **common)
+
+    del start
+    trained = finetune.finished(train_dir)
+    again = trained is None or trained["wall_s"] < 60.0 * s.minutes - 1e-6
+    with st.run("fine-tune", done=not again):
+        if again:
+            (eval_dir / "after.json").unlink(missing_ok=True)  # the weights change
+            trained = finetune.finetune(Path(done_pairs["train_cache"]), Path(done_pairs["val_cache"]),
+                                        train_dir, weights=s.weights, minutes=s.minutes,
+                                        replay=replay_files, threads=s.workers, progress=progress,
+                                        console=console, seed=s.seed)
+    weights = out / "weights.safetensors"
+    finetune.write_weights(train_dir / "best.safetensors", weights, {
+        "adapted_from": s.weights, "adapt_photos": s.photos, "best_step": str(trained["best_step"]),
+        "held_out": done_pairs["held_out"]})
+
+    with st.run("evaluate after", done=(eval_dir / "after.json").is_file()):
+        after = report.evaluate(val_pairs, photos, cameras, [report.DEFAULT_METHOD], str(weights),
+                                eval_dir / "after.json", **common)
+
+    doc = {
+        "version": VERSION, "photos": s.photos, "out": str(out), "weights": str(weights),
+        "settings": asdict(s),
+        "reconstruction": {
+            "num_images": summary["num_images"], "num_registered": len(reconstruct.registered(summary)),
+            "method": reconstruct.METHOD,
+            "intrinsics": "--K" if s.k_file else "EXIF or estimated, refined by bundle adjustment",
+            "registered": reconstruct.registered(summary), "left_out": summary.get("left_out", {}),
+            "model": summary["models"][0]},
+        "pairs": done_pairs,
+        "training": trained,
+        "evaluation": report.compare(before, after),
+        "timings_s": dict(st.timings),
+    }
+    report.write_reports(out, doc)
+    return doc
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def _write_json(path: Path, doc: dict[str, Any]) -> None:
+    from vsmatch.files import write_bytes_atomic
+
+    write_bytes_atomic(path, (json.dumps(doc, indent=1) + "\n").encode())
