@@ -53,7 +53,7 @@ def test_reconstruction_registers_the_photos(adapted):
 
 
 def test_pseudo_ground_truth_agrees_with_the_real_one(adapted, shared_data):
-    from vsmatch.data.pairs import read_pairs
+    from vsmatch.pairs import read_pairs
     from vsmatch.geometry import rotation_error_deg, translation_error_deg
 
     gt = {(p.name0.split("/")[-1], p.name1.split("/")[-1]): p
@@ -112,6 +112,7 @@ def test_report_has_every_figure(adapted):
     for key in ("reconstruction", "pairs", "training", "evaluation", "timings_s", "weights", "settings"):
         assert key in rep
     assert set(rep["timings_s"]) >= {"reconstruct", "pairs", "evaluate before", "fine-tune", "evaluate after"}
+    assert set(rep["cpu_s"]) == set(rep["timings_s"])
     assert rep["training"]["steps"] >= 1 and rep["training"]["batch"] == 4
     assert rep["training"]["num_points"] == 1000
     ev = rep["evaluation"]
@@ -232,7 +233,7 @@ def test_holdout_is_seeded_and_a_fraction_of_images():
 
 
 def test_relative_pose_and_pairs_line_round_trip():
-    from vsmatch.data.pairs import parse_pair_line
+    from vsmatch.pairs import parse_pair_line
 
     R0, t0 = _pose(5, (0, 0, 0))
     R1, t1 = _pose(-20, (2, 0.5, 0))

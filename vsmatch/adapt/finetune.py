@@ -1,6 +1,6 @@
 """Stage 3 of ``vsmatch adapt``: fine-tune the weights on the place's pairs, within a time budget.
 
-``vsmatch train``'s :class:`~vsmatch.train.Trainer`, driven step by step: batch 4, N = 1000
+``vsmatch train``'s :class:`~vsmatch.training.train.Trainer`, driven step by step: batch 4, N = 1000
 (the shipped recipe), the starting weights' own side inputs, the official learning rate for
 batch 4 and the essential loss on from the first step (the weights are already trained).
 Validation (PoseLib on the kept matches, ``--select kept_poselib``: what the default method
@@ -91,7 +91,7 @@ def replay_paths(n: int, fallback_dir: Path) -> list[tuple[str, int, Path]]:
 def synthetic_replay(n: int, fallback_dir: Path, workers: int = 1,
                      progress: Callable[[str, int, int], None] | None = None) -> list[Path]:
     """The synthetic replay set of ``n`` pairs (:func:`replay_paths`), rendered where missing."""
-    from vsmatch.data.build import build_synth
+    from vsmatch.training.build import build_synth
 
     out = []
     for style, k, path in replay_paths(n, fallback_dir):
@@ -120,7 +120,7 @@ def stream_specs(place: Path, place_pairs: int, replay: list[tuple[Path, int]],
 
 
 def cache_pairs(path: Path) -> int:
-    from vsmatch.data.cache import PairCache
+    from vsmatch.training.cache import PairCache
 
     return len(PairCache.open(path))
 
@@ -157,7 +157,7 @@ def finetune(train_cache: Path, val_cache: Path, out: str | Path, *, weights: st
     Raises Interrupted (after saving the state) on Ctrl-C / SIGTERM."""
     from vsmatch.errors import Interrupted
     from vsmatch.files import write_bytes_atomic
-    from vsmatch.train import TrainConfig, Trainer
+    from vsmatch.training.train import TrainConfig, Trainer
 
     if not minutes > 0:
         raise InputError(f"--minutes must be positive, got {minutes}")

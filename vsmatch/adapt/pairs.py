@@ -12,7 +12,7 @@
 * **pseudo ground truth**: each pair's K0, K1 and ``T_0to1`` come from the model's cameras and
   poses (OpenCV pixels: COLMAP's principal point minus 0.5, ``vsmatch.colmap.read_model``),
   written as SuperGlue pairs files, then labelled exactly as ``vsmatch dataset build`` labels
-  real pairs (:func:`vsmatch.data.build.build_real`: the inference front end, the epipolar
+  real pairs (:func:`vsmatch.training.build.build_real`: the inference front end, the epipolar
   distance of every NN match under the pose) into HDF5 caches.
 
 Outputs in the stage folder: ``train_pairs.txt``, ``val_pairs.txt``, ``cameras.txt`` (its header
@@ -188,7 +188,7 @@ def shared_distortion(cameras: Iterable[Any]) -> np.ndarray | None:
 
 
 def distortion_header(dist: np.ndarray) -> str:
-    """The cameras.txt header line that ``vsmatch.data.pairs.read_distortion_header`` reads."""
+    """The cameras.txt header line that ``vsmatch.pairs.read_distortion_header`` reads."""
     keys = ("k1", "k2", "p1", "p2", "k3")
     return "# NOTE: images are DISTORTED: OpenCV " + " ".join(
         f"{k}={float(v)!r}" for k, v in zip(keys, dist)) + "\n"
@@ -244,7 +244,7 @@ def make_pairs(model_dir: str | Path, photos: str | Path, out: str | Path, *,
     EstimationError when no training or no validation pair is left.
     """
     from vsmatch.colmap import read_model
-    from vsmatch.data.build import build_real
+    from vsmatch.training.build import build_real
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

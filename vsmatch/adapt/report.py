@@ -87,6 +87,7 @@ def render_markdown(doc: dict[str, Any]) -> str:
         f"- fine-tuning: {tr['steps']} steps of batch {tr['batch']} at N = {tr['num_points']}, "
         f"best validation step {tr['best_step']}, replay {doc['settings']['replay']}",
         "- wall time (s): " + ", ".join(f"{k} {v:.0f}" for k, v in doc["timings_s"].items()),
+        "- CPU time (s, all cores): " + ", ".join(f"{k} {v:.0f}" for k, v in doc["cpu_s"].items()),
         f"- weights: {doc['weights']}", "",
     ]
     if ev:

@@ -10,6 +10,7 @@ DIR/weights.safetensors, DIR/report.json, DIR/report.md, DIR/timings.json
 from __future__ import annotations
 
 import json
+import os
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
@@ -64,17 +65,22 @@ def _check_settings(out: Path, s: AdaptSettings) -> None:
     write_bytes_atomic(path, (json.dumps(new, indent=1) + "\n").encode())
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process and its finished children (the batch's worker processes)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 class _Stages:
-    """Stage bookkeeping: wall time per stage in DIR/timings.json (a skipped stage keeps the
-    time of the run that made it), one line per stage on the console."""
+    """Stage bookkeeping: wall and CPU seconds per stage in DIR/timings.json (a skipped stage
+    keeps the figures of the run that made it), one line per stage on the console."""
 
     def __init__(self, out: Path, console) -> None:
         self.path = out / "timings.json"
         self.console = console
-        try:
-            self.timings: dict[str, float] = json.loads(self.path.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            self.timings = {}
+        doc = _read_json(self.path) or {}
+        self.wall: dict[str, float] = dict(doc.get("wall_s", {}))
+        self.cpu: dict[str, float] = dict(doc.get("cpu_s", {}))
 
     def say(self, msg: str) -> None:
         if self.console is not None:
@@ -82,17 +88,16 @@ class _Stages:
 
     @contextmanager
     def run(self, name: str, done: bool = False):
-        from vsmatch.files import write_bytes_atomic
-
         if done:
             self.say(f"[dim]{name}: done before, kept[/]")
             yield
             return
         self.say(f"[bold]{name}[/]")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_s()
         yield
-        self.timings[name] = time.perf_counter() - t0
-        write_bytes_atomic(self.path, (json.dumps(self.timings, indent=1) + "\n").encode())
+        self.wall[name] = time.perf_counter() - t0
+        self.cpu[name] = _cpu_s() - c0
+        _write_json(self.path, {"wall_s": self.wall, "cpu_s": self.cpu})
 
 
 def _label_progress(enabled: bool, console):
@@ -213,7 +218,7 @@ def _adapt(photos: Path, out: Path, s: AdaptSettings, progress: bool, console) -
         "pairs": done_pairs,
         "training": trained,
         "evaluation": report.compare(before, after),
-        "timings_s": dict(st.timings),
+        "timings_s": dict(st.wall), "cpu_s": dict(st.cpu),
     }
     report.write_reports(out, doc)
     return doc
