@@ -234,7 +234,7 @@ def write_weights(best: Path, dest: Path, extra: dict[str, Any]) -> Path:
 
     from vsmatch.files import write_bytes_atomic
     from vsmatch.model.half import half_tensors, stored_dtype_note
-    from vsmatch.model.vsformer import read_safetensors
+    from vsmatch.model.loading import read_safetensors
 
     tensors, meta = read_safetensors(best)
     meta = dict(meta, stored_dtype=stored_dtype_note(), source="fine-tuned by vsmatch adapt")
