@@ -1,7 +1,7 @@
 """VSFormer forward speed at N correspondences: the official code, ours in every precision, ONNX.
 
     python bench/model_speed.py [--official DIR] [--onnx FILE] [--sizes 2000] [--repeats 7]
-                                [--threads 1] [--weights FILE.pth] [--no-reference] [--floor]
+                                [--threads 1] [--weights FILE.pth] [--no-reference] [--no-bf16] [--floor]
 
 Everything runs in one process, on the same synthetic pair (``vsmatch.export.sample_input``),
 with the same weights, alternating between the candidates on every repeat, so that the load of
@@ -22,7 +22,9 @@ this shared machine hits them alike:
 float32 forward is profiled (``torch.profiler``, shapes recorded), every matrix product in it
 (``mm``, ``bmm``, ``addmm``, the fused attention) is run again alone at its own shapes, and
 their medians are summed with the profiled time of the image convolutions: the forward's GEMM
-time with every other operation (norms, activations, top-k, gathers) costing nothing.
+time with every other operation (norms, activations, top-k, gathers) costing nothing (the
+convolutions are replayed alone too; the sums are kept in wall and in CPU time, and on a loaded
+machine the CPU-time ratio ``fp32_cpu_over_floor_cpu`` is the one to read).
 ``official / floor`` is then the most that fusing or removing everything but the products
 could gain over the official code in the same precision.  The products are small (2000 x 128
 by 128 x 128 and the like) and run below the CPU's best rate, so the bench also times one
@@ -77,9 +79,13 @@ _GEMMS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::_scaled_dot_product_fla
 _CONVS = ("aten::mkldnn_convolution",)
 
 
-def _replay(name: str, shapes: list) -> object:
-    """A closure running op ``name`` alone on fresh random float32 tensors of ``shapes``."""
+def _replay(name: str, shapes: list, args: list | None = None) -> object:
+    """A closure running op ``name`` alone on fresh random float32 tensors of ``shapes``
+    (a convolution also takes its padding, stride, dilation and groups from ``args``)."""
     t = [torch.randn(*s) if s else None for s in shapes]
+    if name == "aten::mkldnn_convolution":
+        padding, stride, dilation, groups = args[3:7]
+        return lambda: torch.nn.functional.conv2d(t[0], t[1], t[2], stride, padding, dilation, groups)
     if name == "aten::mm":
         return lambda: torch.mm(t[0], t[1])
     if name == "aten::bmm":
@@ -92,10 +98,11 @@ def _replay(name: str, shapes: list) -> object:
 def gemm_floor_ms(forward, repeats: int) -> dict:
     """The float32 GEMM floor of ``forward()`` (see the module docstring): ms per forward.
 
-    Returns {"floor_ms", "gemm_ms", "conv_ms", "gemm_gflop", "ops", "gemm_gflops_per_s",
-    "peak_gflops_per_s", "floor_at_peak_ms"}; gemm_ms is the sum of the replayed products'
-    median wall times, conv_ms the convolutions' profiled time, peak the rate of one 2048^3
-    product and floor_at_peak_ms the products' FLOPs at that rate plus conv_ms.
+    Returns {"floor_ms", "floor_cpu_ms", "gemm_ms", "conv_ms", "gemm_gflop", "ops",
+    "gemm_gflops_per_s", "peak_gflops_per_s", "floor_at_peak_ms"}; gemm_ms is the sum of the
+    replayed products' median wall times, conv_ms the same for the replayed image convolutions,
+    floor_cpu_ms both in CPU time, peak the rate of one 2048^3 product and floor_at_peak_ms the
+    products' FLOPs at that rate plus conv_ms.
     """
     from torch.profiler import ProfilerActivity, profile
 
@@ -104,25 +111,33 @@ def gemm_floor_ms(forward, repeats: int) -> dict:
         with profile(activities=[ProfilerActivity.CPU], record_shapes=True, with_flops=True) as prof:
             forward()
     events = [e for e in prof.events() if e.name in _GEMMS + _CONVS]
-    conv_ms = sum(e.cpu_time_total for e in events if e.name in _CONVS) / 1e3
     gflop = sum((e.flops or 0) for e in events if e.name in _GEMMS) / 1e9
-    gemm_ms, count = 0.0, 0
+    # wall / CPU ms of the replayed products and of the replayed convolutions
+    sums = {"gemm": [0.0, 0.0], "conv": [0.0, 0.0]}
+    count = 0
     with torch.inference_mode():
         cache: dict = {}
         for e in events:
-            if e.name not in _GEMMS:
-                continue
-            key = (e.name, str(e.input_shapes))
+            conv = e.name in _CONVS
+            key = (e.name, str(e.input_shapes), str(getattr(e, "concrete_inputs", "")))
             if key not in cache:
-                fn = _replay(e.name, [list(s) for s in e.input_shapes[:3]])
+                fn = _replay(e.name, [list(s) for s in e.input_shapes[:3]],
+                             list(getattr(e, "concrete_inputs", []) or []))
                 fn()
-                cache[key] = statistics.median(_timed(fn)[1] for _ in range(repeats))
-            gemm_ms += 1e3 * cache[key]
-            count += 1
+                times = [_timed(fn) for _ in range(repeats)]
+                cache[key] = (statistics.median(w for _, w in times), statistics.median(c for c, _ in times))
+            part = sums["conv" if conv else "gemm"]
+            part[0] += 1e3 * cache[key][0]
+            part[1] += 1e3 * cache[key][1]
+            count += 0 if conv else 1
+    (gemm_ms, gemm_cpu_ms), (conv_ms, conv_cpu_ms) = sums["gemm"], sums["conv"]
     a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
     torch.mm(a, b)
     peak = 2 * 2048**3 / 1e9 / statistics.median(_timed(lambda: torch.mm(a, b))[1] for _ in range(repeats))
-    return {"floor_ms": gemm_ms + conv_ms, "gemm_ms": gemm_ms, "conv_ms": conv_ms,
+    # floor_cpu_ms: the same sums in CPU time, the figure to hold against the forward's CPU
+    # time on a loaded machine (wall time there counts the other processes' turns too)
+    return {"floor_ms": gemm_ms + conv_ms, "floor_cpu_ms": gemm_cpu_ms + conv_cpu_ms,
+            "gemm_ms": gemm_ms, "conv_ms": conv_ms,
             "gemm_gflop": gflop, "ops": count,
             "gemm_gflops_per_s": gflop / (gemm_ms / 1e3) if gemm_ms else None,
             "peak_gflops_per_s": peak, "floor_at_peak_ms": 1e3 * gflop / peak + conv_ms}
@@ -144,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--no-reference", action="store_true", help="skip our plain eager path")
     ap.add_argument("--floor", action="store_true", help="also measure the float32 GEMM floor")
+    ap.add_argument("--no-bf16", action="store_true",
+                    help="skip the bf16 row (emulated, so slow, on a CPU without AMX/AVX512_BF16)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     tune_malloc()
@@ -176,7 +193,8 @@ def main(argv: list[str] | None = None) -> int:
         if plain is not None:
             cands["reference"] = lambda: plain(xt, t0, t1)
         cands["fp32"] = lambda: fp32(x[0], i0[0], i1[0])
-        cands["bf16"] = lambda: bf16(x[0], i0[0], i1[0])
+        if not args.no_bf16:
+            cands["bf16"] = lambda: bf16(x[0], i0[0], i1[0])
         if "onnx" in runners:
             onnx = runners["onnx"]
             xo = sample_input(n, side_inputs=onnx.side_inputs)[0][0]  # same rows + its side columns
@@ -191,10 +209,11 @@ def main(argv: list[str] | None = None) -> int:
                     c, w = _timed(fn)
                     cpu[name].append(c)
                     wall[name].append(w)
-        agree = kept_agreement(fp32(x[0], i0[0], i1[0]).kept, bf16(x[0], i0[0], i1[0]).kept)
+        agree = None if args.no_bf16 else kept_agreement(fp32(x[0], i0[0], i1[0]).kept,
+                                                          bf16(x[0], i0[0], i1[0]).kept)
         row = {"N": n, "cpu_ms": {k: round(1e3 * statistics.median(v), 1) for k, v in cpu.items()},
                "wall_ms": {k: round(1e3 * statistics.median(v), 1) for k, v in wall.items()},
-               "bf16_kept_agreement": round(agree, 4)}
+               "bf16_kept_agreement": None if agree is None else round(agree, 4)}
         base = row["cpu_ms"].get("official")
         if base:
             row["cpu_speedup_vs_official"] = {k: round(base / v, 2) for k, v in row["cpu_ms"].items()
@@ -205,6 +224,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.floor:
             fl = gemm_floor_ms(lambda: fp32.net(xt[:, 0], t0, t1), args.repeats)
             row["floor"] = {k: v if isinstance(v, int) or v is None else round(v, 2) for k, v in fl.items()}
+            # ours against the floor of our own products, both from this run (the issue's target)
+            row["floor"]["fp32_over_floor"] = round(row["wall_ms"]["fp32"] / fl["floor_ms"], 2)
+            row["floor"]["fp32_cpu_over_floor_cpu"] = round(row["cpu_ms"]["fp32"] / fl["floor_cpu_ms"], 2)
             if "official" in row["wall_ms"]:
                 for k in ("floor_ms", "floor_at_peak_ms"):
                     row["floor"][f"official_over_{k[:-3]}"] = round(row["wall_ms"]["official"] / fl[k], 2)
@@ -215,13 +237,16 @@ def main(argv: list[str] | None = None) -> int:
             if base and k != "official":
                 line += f"  {row['cpu_speedup_vs_official'][k]:5.2f}x faster than official (CPU time)"
             print(line)
-        print(f"  bf16 keeps {100 * agree:.1f} % of the float32 kept set")
+        if agree is not None:
+            print(f"  bf16 keeps {100 * agree:.1f} % of the float32 kept set")
         if args.floor:
             fl = row["floor"]
             print(f"  float32 GEMM floor: {fl['floor_ms']:.1f} ms ({fl['ops']} products, "
                   f"{fl['gemm_gflop']:.2f} GFLOP at {fl['gemm_gflops_per_s']:.0f} GFLOP/s alone, "
                   f"+ {fl['conv_ms']:.1f} ms of convolutions); at the {fl['peak_gflops_per_s']:.0f} "
                   f"GFLOP/s of a 2048^3 product: {fl['floor_at_peak_ms']:.1f} ms")
+            print(f"  fp32 / floor: {fl['fp32_over_floor']:.2f}x in wall time, "
+                  f"{fl['fp32_cpu_over_floor_cpu']:.2f}x in CPU time ({fl['floor_cpu_ms']:.1f} ms)")
             if "official_over_floor" in fl:
                 print(f"  official / floor: {fl['official_over_floor']:.2f}x (at peak "
                       f"{fl['official_over_floor_at_peak']:.2f}x): the most any float32 implementation "
