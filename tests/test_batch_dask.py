@@ -187,6 +187,32 @@ def test_killed_driver_resumes(frames, cluster: Cluster, tmp_path: Path) -> None
     assert summary(out) == summary(frames[2])
 
 
+def test_ctrl_c_of_the_driver_is_one_line_and_resumable(frames, cluster: Cluster, tmp_path: Path) -> None:
+    """SIGINT to the driver's process group (a terminal's Ctrl-C): one line, exit 130, soon;
+    the kept pairs are skipped by the same command."""
+    from test_batch_interrupt import RESUME_LINE, interrupt_after_first_result
+
+    out = tmp_path / "dask"
+    proc = subprocess.Popen([sys.executable, "-m", "vsmatch.cli", "batch",
+                             *map(str, batch_args(frames, out, cluster))], cwd=str(REPO_ROOT),
+                            env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        seconds, err = interrupt_after_first_result(proc, out / "pairs")
+    finally:
+        if proc.poll() is None:
+            kill_group(proc)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert proc.returncode == 130 and len(lines) == 1 and RESUME_LINE in lines[0], err
+    assert seconds < 8, seconds
+    kept = len(list((out / "pairs").glob("*_matches.npz")))
+    r = run_cli("batch", *batch_args(frames, out, cluster))
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((out / "summary.json").read_text())
+    assert doc["resumed"] >= kept >= 1 and doc["resumed"] + doc["computed"] == NUM_PAIRS
+    assert_same(results(out), results(frames[2]))
+
+
 def test_task_that_kills_every_worker_is_recorded_as_lost(cluster: Cluster) -> None:
     """A task whose worker dies every time it runs it (here: os._exit) ends as ``on_lost``,
     and batch records such a pair as failed without a file, so that a rerun retries it."""
@@ -296,14 +322,16 @@ def test_dask_option_errors_are_one_line(frames, tmp_path: Path) -> None:
     # The lock is taken before the cluster is contacted: a second driver is refused.
     import fcntl
 
-    (tmp_path / "out").mkdir()
-    with open(tmp_path / "out" / ".lock", "a+") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        code, msg = run("--dask", "tcp://127.0.0.1:1")
-    assert code == 2 and "another vsmatch batch" in msg
-    # Nothing listens on the port: one line once the connect timeout is over.
     import socket
 
+    (tmp_path / "out").mkdir()
+    with socket.create_server(("127.0.0.1", 0)) as listening, \
+            open(tmp_path / "out" / ".lock", "a+") as fh:
+        # (a port that answers: the start's probe passes, the lock refuses before any client)
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        code, msg = run("--dask", f"tcp://127.0.0.1:{listening.getsockname()[1]}")
+    assert code == 2 and "another vsmatch batch" in msg
+    # Nothing listens on the port: one line, from a subprocess as a user sees it.
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]  # free once closed
@@ -314,6 +342,92 @@ def test_dask_option_errors_are_one_line(frames, tmp_path: Path) -> None:
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 2 and len(lines) == 1, r.stderr
     assert lines[0].startswith(f"error: cannot reach the Dask scheduler at tcp://127.0.0.1:{port}")
+
+
+def _closed_port() -> int:
+    """A port on 127.0.0.1 that nothing listens on (bound, then closed)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_bad_scheduler_file_or_address_is_one_line_and_creates_nothing(frames, tmp_path: Path) -> None:
+    """Every way --dask-scheduler-file / --dask can be wrong: one line naming the file (or the
+    option) and what it lacks, exit 2, OUT not created, no Dask client made (an empty file
+    used to give distributed's AssertionError and a 60 s wait in Client.__del__)."""
+    from vsmatch.cli import main
+
+    folder, K, _ = frames
+    out = tmp_path / "out"
+    port = _closed_port()
+    files = {"empty.json": "", "blank.json": "  \n", "obj.json": "{}", "list.json": "[1, 2]",
+             "text.json": "tcp://127.0.0.1:8786", "noaddr.json": '{"id": "Scheduler-1"}',
+             "http.json": '{"address": "http://127.0.0.1:8787"}',
+             "stale.json": json.dumps({"address": f"tcp://127.0.0.1:{port}"})}
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+    f = {n: str(tmp_path / n) for n in files}
+    cases = [
+        (["--dask-scheduler-file", f["empty.json"]], [f["empty.json"], "is empty"]),
+        (["--dask-scheduler-file", f["blank.json"]], [f["blank.json"], "is empty"]),
+        (["--dask-scheduler-file", f["obj.json"]], [f["obj.json"], 'has no "address"']),
+        (["--dask-scheduler-file", f["list.json"]], [f["list.json"], 'has no "address"']),
+        (["--dask-scheduler-file", f["noaddr.json"]], [f["noaddr.json"], 'has no "address"']),
+        (["--dask-scheduler-file", f["text.json"]], [f["text.json"], "is not JSON"]),
+        (["--dask-scheduler-file", f["http.json"]], [f["http.json"], "protocol 'http'", "dashboard"]),
+        (["--dask-scheduler-file", f["stale.json"]],
+         [f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port} (from the scheduler file "
+          f"{f['stale.json']})", "connection refused", "stale"]),
+        (["--dask", f"tcp://127.0.0.1:{port}"],
+         [f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port}:", "connection refused"]),
+        (["--dask", f"127.0.0.1:{port}"], ["cannot reach", "connection refused"]),  # tcp implied
+        (["--dask", "http://127.0.0.1:8787"], ["--dask: 'http://127.0.0.1:8787'", "protocol 'http'"]),
+        (["--dask", "ftp://127.0.0.1:8786"], ["protocol 'ftp'"]),
+        (["--dask", "tcp://127.0.0.1:port"], ["is not a Dask scheduler address"]),
+        (["--dask", "tcp://:8786"], ["is not a Dask scheduler address"]),
+    ]
+    runner = CliRunner()
+    for args, needles in cases:
+        res = runner.invoke(main, ["batch", str(folder), "--out", str(out), "--K", str(K), *args])
+        lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+        assert res.exit_code == 2 and len(lines) == 1, (args, res.stderr, res.exc_info)
+        assert lines[0].startswith("error: ") and all(n in lines[0] for n in needles), (args, lines)
+        assert not out.exists(), args
+
+
+def test_scheduler_probe_gives_up_after_its_timeout() -> None:
+    """A port that never answers (a listening socket whose accept queue is full drops further
+    connects) is one line after the probe's timeout, not after Dask's 30 s."""
+    import socket
+
+    from vsmatch.errors import InputError
+    from vsmatch.parallel import DaskTarget
+
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(0)
+        port = srv.getsockname()[1]
+        # Fill the accept queue (never accepted) so that a further connect gets no answer.
+        fillers = []
+        try:
+            for _ in range(8):
+                c = socket.socket()
+                c.setblocking(False)
+                c.connect_ex(("127.0.0.1", port))
+                fillers.append(c)
+            t0 = time.monotonic()
+            try:
+                DaskTarget(address=f"tcp://127.0.0.1:{port}").probe(timeout=0.3)
+            except InputError as exc:
+                assert "no answer in 0.3 s" in str(exc), exc
+            else:  # the kernel accepted it after all (a larger backlog): nothing to check
+                pytest.skip("this kernel's listen backlog accepted every connect")
+            assert time.monotonic() - t0 < 10
+        finally:
+            for c in fillers:
+                c.close()
 
 
 def test_scheduler_probe_sees_a_kill_before_the_client_does(tmp_path: Path) -> None:

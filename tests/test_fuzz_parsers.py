@@ -325,8 +325,12 @@ def _huge_png() -> bytes:
 def test_image_with_huge_dimensions_is_a_one_line_error() -> None:
     p = _tmpfile(_huge_png(), ".png")
     try:
-        with pytest.raises(VsmatchError):
+        with pytest.raises(VsmatchError) as info:
             load_image(p)
+        msg = str(info.value)
+        assert "60000x60000 pixels, more than OpenCV reads (CV_IO_MAX_IMAGE_PIXELS" in msg, msg
+        # OpenCV's own message carries its version and source path: not the user's business
+        assert "loadsave.cpp" not in msg and "OpenCV(" not in msg and "\n" not in msg, msg
     finally:
         p.unlink()
 

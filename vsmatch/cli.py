@@ -565,7 +565,7 @@ def train_cmd(data: str, val: str, out_dir: Path, resume: bool, steps: int, batc
 
 def _interrupted(out_dir: Path) -> Interrupted:
     """Ctrl-C in a resumable command: every finished pair is on disk, the rerun skips it."""
-    return Interrupted(f"interrupted; the finished pairs are kept in {out_dir}: run the same "
+    return Interrupted(f"interrupted; every finished pair is kept in {out_dir}: run the same "
                        "command again to resume")
 
 

@@ -154,11 +154,23 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
     try:
         img = cv2.imread(str(p), cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
     except cv2.error as exc:  # e.g. a header above OpenCV's CV_IO_MAX_IMAGE_PIXELS
-        what = str(exc).strip().splitlines()[-1] if str(exc).strip() else "OpenCV error"
-        raise ImageError(f"cannot decode image ({what[:160]}): {p}") from None
+        raise ImageError(f"cannot decode image ({_opencv_reason(exc, data)}): {p}") from None
     if img is None or img.size == 0:
         raise ImageError(f"cannot decode image (not an image, truncated or unsupported): {p}")
     return to_rgb_uint8(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+
+
+def _opencv_reason(exc: "cv2.error", data: bytes) -> str:
+    """What OpenCV's imread refused, in words: its condition, not its message (which carries
+    OpenCV's version, source path and line)."""
+    err = " ".join(str(getattr(exc, "err", "") or "").split())
+    if "CV_IO_MAX_IMAGE_PIXELS" in err:
+        size = ""
+        if data.startswith(_PNG_SIGNATURE) and data[12:16] == b"IHDR" and len(data) >= 24:
+            size = f"{int.from_bytes(data[16:20], 'big')}x{int.from_bytes(data[20:24], 'big')} "
+        return (f"its header claims {size}pixels, more than OpenCV reads "
+                "(CV_IO_MAX_IMAGE_PIXELS, 2^30 unless that environment variable is raised)")
+    return err[:160] or "OpenCV error"
 
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import os
 import pickle
 import sys
@@ -95,6 +96,11 @@ def _portable(exc: BaseException) -> BaseException:
 
 def _worker_init(threads: int, initializer: Callable[..., Any] | None, initargs: tuple) -> None:
     global _INIT_ERROR, _STATE
+    # Ctrl-C reaches the whole process group: the parent decides (WorkerPool.__exit__ stops
+    # the workers), so a worker neither prints a KeyboardInterrupt traceback nor half-stops.
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _set_threads(threads)
     if initializer is None:
         return
@@ -143,7 +149,14 @@ class WorkerPool:
         if self.workers == 1:
             _STATE = None  # in-process: drop the state (its caches, its model reference) now
         if self._executor is not None:
-            # On an error or Ctrl-C, pending chunks are dropped rather than waited for.
+            if exc and exc[0] is not None:
+                # An error or Ctrl-C: pending chunks are dropped and the running ones stopped
+                # rather than waited for (a chunk is up to 8 pairs, seconds of work). Every
+                # file a task writes is atomic, so a stopped one leaves only a hidden temp
+                # file, which the next run removes; finished pairs are on disk already.
+                for proc in list((getattr(self._executor, "_processes", None) or {}).values()):
+                    with contextlib.suppress(Exception):
+                        proc.terminate()
             self._executor.shutdown(wait=True, cancel_futures=True)
             self._executor = None
 
@@ -200,9 +213,66 @@ class ClusterError(VsmatchError):
     """The Dask cluster failed during a run (its scheduler went away); exit code 1."""
 
 
+# Protocols a Dask scheduler listens on that a driver on another machine can reach.
+DASK_PROTOCOLS = ("tcp", "tls", "ws", "wss", "ucx")
+DASK_DEFAULT_PORT = 8786  # distributed's default scheduler port (an address without one)
+# How long the start of a run waits for the scheduler's port to answer: a wrong or stale
+# address is then one line in about this long, instead of Dask's 30 s connect timeout.
+DASK_PROBE_SECONDS = 2.0
+
+
+def _check_address(address: str, where: str) -> tuple[str, int]:
+    """(host, port) of a scheduler address; InputError naming ``where`` when it is none."""
+    from urllib.parse import urlsplit
+
+    text = address.strip()
+    url = urlsplit(text if "://" in text else f"tcp://{text}")
+    hint = "a Dask scheduler address looks like tcp://HOST:8786"
+    if url.scheme not in DASK_PROTOCOLS:
+        extra = " (http:// is the dashboard's, not the scheduler's)" if url.scheme in ("http", "https") else ""
+        raise InputError(f"{where}: {address!r} is not a Dask scheduler address: protocol "
+                         f"{url.scheme!r} is none of {', '.join(DASK_PROTOCOLS)}{extra}; {hint}")
+    try:
+        port = url.port or DASK_DEFAULT_PORT
+    except ValueError:
+        port = None
+    if not url.hostname or port is None or url.path not in ("", "/"):
+        raise InputError(f"{where}: {address!r} is not a Dask scheduler address; {hint}")
+    return url.hostname, port
+
+
+def _read_scheduler_file(path: Path) -> str:
+    """The ``address`` of a scheduler file (the JSON ``dask scheduler --scheduler-file`` writes);
+    InputError naming the file and what it lacks."""
+    started = "(written by `dask scheduler --scheduler-file FILE` when the scheduler starts)"
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"Dask scheduler file not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read the Dask scheduler file {path}: {one_line(exc)}") from None
+    if not text.strip():
+        raise InputError(f"Dask scheduler file {path} is empty: it has no scheduler address "
+                         f"{started}")
+    try:
+        doc = json.loads(text)
+    except ValueError as exc:
+        raise InputError(f"Dask scheduler file {path} is not JSON ({one_line(exc)}); it should "
+                         f"hold the scheduler's address {started}") from None
+    address = doc.get("address") if isinstance(doc, dict) else None
+    if not isinstance(address, str) or not address.strip():
+        raise InputError(f'Dask scheduler file {path} has no "address" (the scheduler\'s, e.g. '
+                         f'"tcp://HOST:8786") {started}')
+    return address.strip()
+
+
 @dataclass(frozen=True)
 class DaskTarget:
-    """Which Dask scheduler to use: an address (``tcp://host:8786``) or a scheduler file."""
+    """Which Dask scheduler to use: an address (``tcp://host:8786``) or a scheduler file.
+
+    From ``from_options`` both are set for a scheduler file: its path and the address read
+    from it (the client connects to that address; messages name both).
+    """
 
     address: str | None = None
     scheduler_file: str | None = None
@@ -210,17 +280,44 @@ class DaskTarget:
     @classmethod
     def from_options(cls, address: str | None,
                      scheduler_file: str | os.PathLike | None) -> "DaskTarget | None":
-        """The target of ``--dask`` / ``--dask-scheduler-file``, or None for neither."""
+        """The target of ``--dask`` / ``--dask-scheduler-file``, or None for neither; checked
+        without contacting anything (InputError: one line naming the file and what it lacks)."""
         if address and scheduler_file:
             raise InputError("give either --dask ADDRESS or --dask-scheduler-file FILE, not both")
         if scheduler_file:
-            if not Path(scheduler_file).is_file():
-                raise InputError(f"Dask scheduler file not found: {scheduler_file}")
-            return cls(scheduler_file=os.path.abspath(scheduler_file))
-        return cls(address=str(address)) if address else None
+            path = Path(scheduler_file)
+            found = _read_scheduler_file(path)
+            _check_address(found, f"Dask scheduler file {path}")
+            return cls(address=found, scheduler_file=os.path.abspath(path))
+        if address:
+            _check_address(address, "--dask")
+            return cls(address=str(address).strip())
+        return None
+
+    def probe(self, timeout: float = DASK_PROBE_SECONDS) -> None:
+        """InputError when nothing answers at the scheduler's port within ``timeout`` seconds
+        (a TCP connect; ucx is not probed); a run checks this before it creates anything."""
+        import socket
+
+        if self.address is None:
+            return
+        scheme = self.address.split("://", 1)[0] if "://" in self.address else "tcp"
+        if scheme == "ucx":
+            return
+        host, port = _check_address(self.address, str(self))
+        try:
+            socket.create_connection((host, port), timeout=timeout).close()
+        except OSError as exc:
+            why = (f"no answer in {timeout:g} s" if isinstance(exc, TimeoutError)
+                   else (exc.strerror or one_line(exc)).lower())
+            hint = "is the scheduler running, or is the file stale?" if self.scheduler_file \
+                else "is the scheduler running?"
+            raise InputError(f"cannot reach the Dask scheduler at {self}: {why}; {hint}") from None
 
     def __str__(self) -> str:
-        return self.address or f"the scheduler of {self.scheduler_file}"
+        if self.scheduler_file and self.address:
+            return f"{self.address} (from the scheduler file {self.scheduler_file})"
+        return self.address or f"the address in the scheduler file {self.scheduler_file}"
 
 
 # Per worker thread of a Dask worker process: the pool token its state was made for, the
@@ -296,8 +393,11 @@ class DaskPool:
         # one line (ClusterError) instead, so its loggers are quiet while the pool is open.
         self._quiet = _quiet_loggers(("distributed", "tornado", "asyncio"))
         try:
-            self.client = Client(self.target.address, scheduler_file=self.target.scheduler_file,
-                                 set_as_default=False)
+            if self.target.address is not None:  # (a scheduler file's address is read already)
+                self.client = Client(self.target.address, set_as_default=False)
+            else:
+                self.client = Client(scheduler_file=self.target.scheduler_file,
+                                     set_as_default=False)
         except (OSError, TimeoutError, ValueError) as exc:
             self._quiet.close()
             raise InputError(f"cannot reach the Dask scheduler at {self.target}: "

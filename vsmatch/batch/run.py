@@ -39,7 +39,7 @@ from vsmatch.batch.selfcal import (
 from vsmatch.batch.settings import BatchSettings, checked_settings
 from vsmatch.batch.stages import WorkerConfig, init_worker, run_task
 from vsmatch.batch.summary import BatchReport, write_summary
-from vsmatch.errors import InputError
+from vsmatch.errors import InputError, Interrupted
 
 RUN_VERSION = 1
 
@@ -285,6 +285,8 @@ def run_batch(
     if target is not None and workers != 1:
         raise InputError("--workers is for the local pool; with --dask the cluster's workers "
                          "run the pairs")
+    if target is not None:
+        target.probe()  # a wrong or stale address: one line now, and no OUT created
     pairs, base, desc = build_pairs(source, pairs_file, root, pairing)
     intr = resolve_intrinsics(k_file, cameras, pairs)
     layout = make_layout(out, cache_dir)
@@ -307,17 +309,22 @@ def run_batch(
         workers = max(1, min(workers, len(pairs) if plan is None else len(plan.pending)))
         failed_images: dict[str, tuple[str, str]] = {}
         bar = _progress(console, progress)
-        with bar, open_pool(workers if busy else 1, init_worker if busy else None,
-                            (cfg,), dask=target if busy else None) as pool:
-            if calibrate:  # every image described here, so the pair stage needs no feature stage
-                pairs, cams_doc, failed_images = calibration_stage(pool, layout, pairs, base, bar)
-                plan = plan_run(layout, pairs, base, intr)
-            elif plan.pending:
-                failed_images, _ = feature_stage(pool, plan.images, bar)
-            if plan.pending:
-                pair_stage(pool, plan, failed_images, layout, bar)
-            workers = pool.workers
-            executor = pool.description
+        try:
+            with bar, open_pool(workers if busy else 1, init_worker if busy else None,
+                                (cfg,), dask=target if busy else None) as pool:
+                if calibrate:  # every image described here: the pair stage needs no feature stage
+                    pairs, cams_doc, failed_images = calibration_stage(pool, layout, pairs, base, bar)
+                    plan = plan_run(layout, pairs, base, intr)
+                elif plan.pending:
+                    failed_images, _ = feature_stage(pool, plan.images, bar)
+                if plan.pending:
+                    pair_stage(pool, plan, failed_images, layout, bar)
+                workers = pool.workers
+                executor = pool.description
+        except KeyboardInterrupt:
+            # Every finished pair's file is on disk (atomic writes); the rerun skips them.
+            raise Interrupted(f"interrupted; every finished pair is kept in {layout.out}: run the "
+                              "same command again to resume") from None
         # What summary.json says the cameras came from: the calibration when there was one.
         camera_source = summary_of(cams_doc) if cams_doc is not None else intr.source
         # The finished records, in pair order: what a whole-run export would start from.
