@@ -144,3 +144,22 @@ def test_cli_batch_without_K_reports_the_cameras(castle, tmp_path) -> None:
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summary["num_ok"] == 3 and summary["num_failed"] == 3
     assert "Traceback" not in r.stderr
+    # The run's summary says the estimated focal length and how sure it is.
+    (name,) = cams["groups"]
+    out = " ".join(r.stdout.split())
+    assert "no intrinsics given: cameras calibrated from the pairs" in out, r.stdout
+    assert (f"camera {name}, 3 image(s): focal {group['focal']:.1f} px estimated from 3 of 3 pairs "
+            f"(median, spread {100 * group['spread']:.1f} %)") in out, r.stdout
+
+
+def test_summary_names_a_prior_and_exif_images() -> None:
+    from vsmatch.batch.summary import camera_lines
+
+    cams = {"exif_images": 4, "groups": {"640x480 (no EXIF camera)": {
+        "images": 2, "focal": 768.0, "source": "prior", "spread": None, "pairs_tried": 1,
+        "pairs_used": 0, "warning": "focal length of camera X not recoverable: forward motion"}}}
+    lines = camera_lines(cams)
+    assert lines[0].startswith("camera 640x480 (no EXIF camera), 2 image(s): focal 768.0 px is "
+                               "COLMAP's prior") and "forward motion" in lines[0]
+    assert lines[1] == "4 image(s) with the focal length of their EXIF"
+    assert camera_lines(None) == []

@@ -61,9 +61,26 @@ class Interrupted(VsmatchError):
 
 
 class FileSystemError(VsmatchError):
-    """The operating system refused a read or write (disk full, permission denied, ...)."""
+    """The operating system refused a read or write (disk full, permission denied, ...).
+
+    ``errno``: the OSError's errno when known (kept across processes)."""
 
     exit_code = 2
+
+    def __init__(self, message: str, errno: int | None = None) -> None:
+        super().__init__(message)
+        self.errno = errno
+
+    def __reduce__(self):
+        return type(self), (str(self), self.errno)
+
+
+def out_of_space(exc: BaseException) -> bool:
+    """Whether ``exc`` is a full disk or quota (ENOSPC, EDQUOT): never a problem of one input,
+    so a batch stops on it instead of recording a pair as failed, and resumes once there is room."""
+    import errno
+
+    return getattr(exc, "errno", None) in (errno.ENOSPC, errno.EDQUOT)
 
 
 class Interrupted(VsmatchError):
@@ -90,5 +107,5 @@ def as_known(exc: BaseException) -> VsmatchError | None:
     if isinstance(exc, OSError) and exc.errno is not None:
         what = exc.strerror or one_line(exc)
         where = f": {exc.filename}" if exc.filename else ""
-        return FileSystemError(f"{what}{where}")
+        return FileSystemError(f"{what}{where}", exc.errno)
     return None

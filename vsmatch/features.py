@@ -28,7 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vsmatch.errors import ImageError
+from vsmatch.errors import FileSystemError, ImageError
 
 SIFT_NUM_FEATURES = 2000
 SIFT_CONTRAST_THRESHOLD = 1e-5
@@ -538,9 +538,12 @@ class FeatureCache:
                          descriptors=item.features.descriptors,
                          model_image=item.model_image)
             os.replace(tmp, f)
-        except BaseException:
+        except BaseException as exc:
             try:
                 os.unlink(tmp)
             except OSError:
                 pass
+            if isinstance(exc, OSError):  # named: a bare write error says no file
+                raise FileSystemError(f"cannot write the feature cache {f}: "
+                                      f"{exc.strerror or exc}", exc.errno) from None
             raise

@@ -11,7 +11,7 @@ import re
 import tempfile
 from pathlib import Path
 
-from vsmatch.errors import VsmatchError
+from vsmatch.errors import FileSystemError
 
 __all__ = ["write_bytes_atomic", "current_umask", "user_cache_dir"]
 
@@ -48,14 +48,15 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temp file in the same folder and os.replace.
 
     The file gets the permissions a plain ``open(path, "wb")`` would give (0666 less the
-    umask; mkstemp alone makes 0600). VsmatchError names the path when it cannot be written.
+    umask; mkstemp alone makes 0600). FileSystemError (exit code 2, with the errno) names the
+    path when it cannot be written.
     """
     p = Path(path)
     try:
         fd, tmp = tempfile.mkstemp(dir=p.parent if str(p.parent) else ".", prefix=f".{p.name}.",
                                    suffix=".tmp")
     except OSError as exc:
-        raise VsmatchError(f"cannot write {p}: {exc.strerror or exc}") from None
+        raise FileSystemError(f"cannot write {p}: {exc.strerror or exc}", exc.errno) from None
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
@@ -66,4 +67,4 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
             os.unlink(tmp)
         except OSError:
             pass
-        raise VsmatchError(f"cannot write {p}: {exc.strerror or exc}") from None
+        raise FileSystemError(f"cannot write {p}: {exc.strerror or exc}", exc.errno) from None

@@ -10,12 +10,17 @@ still holds for the images). The two stages run the same task function
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn,
+                           TimeElapsedColumn)
+from rich.text import Text
 
 from vsmatch.batch.cameras import Intrinsics, camera_signature, resolve_intrinsics
 from vsmatch.batch.pairing import BatchPair, build_pairs
@@ -39,7 +44,8 @@ from vsmatch.batch.selfcal import (
 from vsmatch.batch.settings import BatchSettings, checked_settings
 from vsmatch.batch.stages import WorkerConfig, init_worker, run_task
 from vsmatch.batch.summary import BatchReport, write_summary
-from vsmatch.errors import InputError, Interrupted
+from vsmatch.errors import (FileSystemError, InputError, Interrupted, VsmatchError, as_known,
+                             one_line, out_of_space)
 
 RUN_VERSION = 1
 
@@ -212,7 +218,8 @@ def pair_stage(pool, plan: RunPlan, failed_images: dict[str, tuple[str, str]],
                layout: Layout, bar) -> None:
     """Estimate every pending pair (its record into ``plan.records``); a pair with an image
     the feature stage found unusable fails with that image's reason without estimating."""
-    t_pair = bar.add_task("pairs", total=len(plan.records), completed=plan.resumed)
+    t_pair = bar.add_task("pairs", total=len(plan.records), completed=plan.resumed,
+                          base=plan.resumed)
     todo = []
     for p in plan.pending:
         bad = next((n for n in (p.name0, p.name1) if n in failed_images), None)
@@ -221,6 +228,8 @@ def pair_stage(pool, plan: RunPlan, failed_images: dict[str, tuple[str, str]],
             continue
         plan.records[p.index] = write_failure(layout, p, *failed_images[bad], plan.keys[p.index])
         bar.advance(t_pair)
+    # (failed without estimating: instant, so not part of the rate either)
+    bar.update(t_pair, base=len(plan.records) - len(todo))
     nfail = sum(r is not None and r["status"] != "ok" for r in plan.records)
     if nfail:
         bar.update(t_pair, description=f"pairs ({nfail} failed)")
@@ -234,21 +243,47 @@ def pair_stage(pool, plan: RunPlan, failed_images: dict[str, tuple[str, str]],
         bar.advance(t_pair)
 
 
-def _progress(console, enabled: bool):
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn,
-                               TextColumn, TimeElapsedColumn, TimeRemainingColumn)
-    from rich.text import Text
-
-    class _Rate(ProgressColumn):
-        """Items per second over the recent window (rich's own speed estimate)."""
-
-        def render(self, task) -> Text:
-            speed = task.finished_speed or task.speed
-            return Text("-- /s" if speed is None else f"{speed:.2f}/s", style="progress.data.speed")
-
+def _progress(console, enabled: bool, get_time=None):
+    """The run's progress bar. A task's rate and ETA count only the items computed in this run:
+    ``fields["base"]`` is what it started with (resumed pairs, pairs of unreadable images), and
+    the rate is (completed - base) over the task's elapsed time, so neither resumed pairs nor
+    a burst of results (a finished chunk of up to 8 pairs) looks like speed."""
     return Progress(TextColumn("[bold]{task.description}[/]"), BarColumn(), MofNCompleteColumn(),
-                    _Rate(), TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
-                    console=console, disable=not enabled, transient=False)
+                    RunRateColumn(), TimeElapsedColumn(), TextColumn("eta"), RunEtaColumn(),
+                    console=console, disable=not enabled, transient=False, get_time=get_time)
+
+
+def run_rate(task) -> float | None:
+    """Items per second computed in this run (see ``_progress``), None before the first."""
+    done = task.completed - task.fields.get("base", 0)
+    elapsed = task.finished_time if task.finished else task.elapsed
+    if done <= 0 or not elapsed:
+        return None
+    return done / elapsed
+
+
+class RunRateColumn(ProgressColumn):
+    """Items per second computed in this run."""
+
+    def render(self, task) -> Text:
+        rate = run_rate(task)
+        return Text("-- /s" if rate is None else f"{rate:.2f}/s", style="progress.data.speed")
+
+
+class RunEtaColumn(ProgressColumn):
+    """Time left at this run's rate."""
+
+    max_refresh = 0.5  # as rich's own ETA column: no flicker
+
+    def render(self, task) -> Text:
+        rate = run_rate(task)
+        if task.finished:
+            return Text("0:00:00", style="progress.remaining")
+        if rate is None or task.total is None:
+            return Text("-:--:--", style="progress.remaining")
+        seconds = int(round((task.total - task.completed) / rate))
+        hours, rest = divmod(seconds, 3600)
+        return Text(f"{hours}:{rest // 60:02d}:{rest % 60:02d}", style="progress.remaining")
 
 
 # ---------------------------------------------------------------------------- the run
@@ -321,6 +356,14 @@ def run_batch(
                     pair_stage(pool, plan, failed_images, layout, bar)
                 workers = pool.workers
                 executor = pool.description
+        except (OSError, VsmatchError) as exc:
+            if not out_of_space(exc):
+                raise
+            # A full disk: every finished pair's file is complete (atomic writes), the one
+            # being written is not there at all; the rerun skips the finished ones.
+            raise FileSystemError(f"{one_line(as_known(exc))}; every finished pair is kept in "
+                                  f"{layout.out}: free some space and run the same command "
+                                  "again to resume", errno.ENOSPC) from None
         except KeyboardInterrupt:
             # Every finished pair's file is on disk (atomic writes); the rerun skips them.
             raise Interrupted(f"interrupted; every finished pair is kept in {layout.out}: run the "
@@ -331,6 +374,7 @@ def run_batch(
         report = BatchReport([r for r in plan.records if r is not None],
                              {n: r for n, (r, _) in failed_images.items()}, layout.out,
                              time.perf_counter() - t_start,
-                             computed=len(plan.pending), resumed=plan.resumed)
+                             computed=len(plan.pending), resumed=plan.resumed,
+                             cameras=camera_source if cams_doc is not None else None)
         write_summary(report, layout, settings, desc, camera_source, workers, executor)
     return report

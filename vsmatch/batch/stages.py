@@ -26,7 +26,7 @@ from vsmatch.batch.cameras import Intrinsics, camera_signature, image_info
 from vsmatch.batch.pairing import BatchPair
 from vsmatch.batch.results import Layout, file_stamp, write_failure, write_result
 from vsmatch.batch.settings import BatchSettings
-from vsmatch.errors import as_known, one_line
+from vsmatch.errors import as_known, one_line, out_of_space
 
 #: torch threads for a pair in every process, whatever --workers is (see fixed_torch_threads).
 PAIR_TORCH_THREADS = 1
@@ -83,6 +83,8 @@ class BatchWorker:
             info = image_info(self.root / name, feats.image_size) if self.intrinsics.auto else None
             return name, None, info
         except Exception as exc:  # noqa: BLE001 - one bad image must not stop the run
+            if out_of_space(exc):
+                raise  # a full disk stops the run (resumable), it is no image's failure
             return name, (failure_reason(exc), type(exc).__name__), None
 
     def focal(self, pair: BatchPair) -> dict[str, Any]:
@@ -92,6 +94,8 @@ class BatchWorker:
         try:
             res = self.est.estimate(self.root / pair.name0, self.root / pair.name1)
         except Exception as exc:  # noqa: BLE001 - a pair that fails just gives no estimate
+            if out_of_space(exc):
+                raise
             out["error"] = failure_reason(exc)
             return out
         for i, (K, src) in enumerate(((res.K0, res.K0_source), (res.K1, res.K1_source))):
@@ -109,6 +113,8 @@ class BatchWorker:
             cam0, cam1 = self.intrinsics.cameras(pair)
             res = self.est.estimate(p0, p1, cam0, cam1)
         except Exception as exc:  # noqa: BLE001 - recorded; the run goes on
+            if out_of_space(exc):
+                raise  # (the feature cache's write): stop, do not record a failure
             detail = None if as_known(exc) is not None else traceback.format_exc()
             return write_failure(self.layout, pair, failure_reason(exc), type(exc).__name__,
                                  key, time.perf_counter() - t0, detail)

@@ -29,6 +29,8 @@ class BatchReport:
     elapsed: float
     computed: int
     resumed: int
+    # A run without intrinsics: what it says about its cameras (selfcal.summary_of), else None.
+    cameras: dict[str, Any] | None = None
 
     @property
     def num_failed(self) -> int:
@@ -79,8 +81,30 @@ def write_summary(report: BatchReport, layout: Layout, settings: BatchSettings,
     write_atomic(layout.json, json_bytes(doc))
 
 
+def camera_lines(cameras: dict[str, Any] | None) -> list[str]:
+    """A self-calibrated run's cameras in words: each camera's focal length and how sure it is
+    (how many pairs gave it, how far they spread), EXIF images counted; [] with intrinsics."""
+    if not cameras:
+        return []
+    lines = []
+    for name, g in cameras.get("groups", {}).items():
+        what = f"camera {name}, {g.get('images', '?')} image(s): focal {g['focal']:.1f} px"
+        if g.get("source") == "estimated":
+            spread = g.get("spread")
+            sure = f", spread {100 * spread:.1f} %" if spread is not None else ""
+            lines.append(f"{what} estimated from {g.get('pairs_used')} of {g.get('pairs_tried')} "
+                         f"pairs (median{sure})")
+        else:
+            lines.append(f"{what} is COLMAP's prior 1.2 x max(w, h), not estimated: "
+                         f"{g.get('warning') or 'not recoverable'}")
+    if cameras.get("exif_images"):
+        lines.append(f"{cameras['exif_images']} image(s) with the focal length of their EXIF")
+    return lines
+
+
 def render_summary(report: BatchReport, max_rows: int = 20):
-    """One count line, then a rich table of the failed pairs (at most ``max_rows``)."""
+    """One count line, a self-calibrated run's cameras, then a rich table of the failed pairs
+    (at most ``max_rows``)."""
     from rich import box
     from rich.console import Group
     from rich.table import Table
@@ -89,6 +113,10 @@ def render_summary(report: BatchReport, max_rows: int = 20):
     rate = f", {report.rate:.2f} pairs/s" if report.rate else ""
     line = Text(f"{len(report.records)} pairs: {report.num_ok} ok, {report.num_failed} failed "
                 f"({report.computed} computed, {report.resumed} from an earlier run{rate})")
+    cams = camera_lines(report.cameras)
+    if cams:
+        line = Text("\n".join([line.plain, "no intrinsics given: cameras calibrated from the pairs "
+                               f"({report.out / 'cameras.json'})", *(f"  {c}" for c in cams)]))
     failed = [r for r in report.records if r["status"] != "ok"]
     if not failed:
         return line
