@@ -83,11 +83,17 @@ def findEssentialMat(  # noqa: N802 - OpenCV's name
     weights: str = "default",
     backend: str = "auto",
     device: str = "cpu",
+    ratios: np.ndarray | None = None,
+    mutual: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """E (3, 3) float64 and mask (N, 1) uint8 from (N, 2) pixel correspondences.
 
     Like ``cv2.findEssentialMat`` (threshold in pixels); ``cameraMatrix2`` and distortion
-    vectors are optional extras. vsformer methods need ``image1`` and ``image2``.
+    vectors are optional extras. Classic methods (RANSAC, MAGSAC, ACCURATE, POSELIB) need the
+    points alone; ``ratio+X`` also ``ratios`` (N,), Lowe's d1/d2 of each match; vsformer methods,
+    the default included, ``image1`` and ``image2`` and, for the shipped weights, ``ratios`` and
+    ``mutual`` (N,) bool (the match is also the nearest neighbour from image 2 to image 1).
+    A missing one raises an InputError saying what to pass (docs/api.md).
     """
     cam0 = Camera(np.asarray(cameraMatrix, np.float64), distCoeffs1)
     if cameraMatrix2 is None:  # one camera for both images, as in OpenCV
@@ -96,7 +102,8 @@ def findEssentialMat(  # noqa: N802 - OpenCV's name
         cam1 = Camera(np.asarray(cameraMatrix2, np.float64), distCoeffs2)
     est = TwoViewEstimator(method=_method_name(method), weights=weights, backend=backend,
                            device=device, threshold=threshold, prob=prob, max_iters=maxIters)
-    res = est.estimate_points(points1, points2, cam0, cam1, image1, image2)
+    res = est.estimate_points(points1, points2, cam0, cam1, image1, image2, ratios=ratios,
+                              mutual=mutual)
     return res.E, res.inliers.astype(np.uint8).reshape(-1, 1)
 
 

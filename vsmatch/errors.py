@@ -83,12 +83,6 @@ def out_of_space(exc: BaseException) -> bool:
     return getattr(exc, "errno", None) in (errno.ENOSPC, errno.EDQUOT)
 
 
-class Interrupted(VsmatchError):
-    """The user stopped the command (Ctrl-C, SIGINT); 130 = 128 + SIGINT, as shells report it."""
-
-    exit_code = 130
-
-
 def one_line(exc: BaseException) -> str:
     """The message of ``exc`` on one line (whitespace collapsed); its class name when empty."""
     return " ".join(str(exc).split()) or type(exc).__name__

@@ -580,8 +580,16 @@ class TwoViewEstimator:
 
     def estimate_points(self, pts0: np.ndarray, pts1: np.ndarray, K0: CameraLike,
                         K1: CameraLike | None = None, img0: Any = None, img1: Any = None,
-                        method: str | None = None) -> PoseResult:
-        """Pose from given pixel correspondences (N, 2) + (N, 2); images only for vsformer."""
+                        method: str | None = None, ratios: np.ndarray | None = None,
+                        mutual: np.ndarray | None = None) -> PoseResult:
+        """Pose from given pixel correspondences (N, 2) + (N, 2).
+
+        What each method needs besides the points: ``ratio+X`` the ``ratios`` (N,) (Lowe's
+        d1/d2 of each match's two nearest descriptor distances); vsformer methods both images
+        (the network's visual input) and whatever side inputs the weights read (the shipped
+        weights: ``ratios`` and ``mutual`` (N,) bool, the match is also the nearest neighbour
+        from image 2 to image 1). A missing one is an InputError that says what to pass.
+        """
         a = np.asarray(pts0, np.float64).reshape(-1, 2)
         b = np.asarray(pts1, np.float64).reshape(-1, 2)
         if len(a) != len(b):
@@ -589,17 +597,51 @@ class TwoViewEstimator:
         cam0 = as_camera(K0)
         cam1 = as_camera(K1) if K1 is not None else cam0
         method = self.method if method is None else method
+        prefix, _ = parse_method(method)
+        n = len(a)
+        ratios = _per_match(ratios, "ratios", n, np.float32)
+        mutual = _per_match(mutual, "mutual", n, bool)
+        classic = "e.g. method=vsmatch.POSELIB, which needs the points alone"
+        if prefix == "ratio" and ratios is None:
+            raise InputError(f"method {method} on points needs ratios= (Lowe's ratio d1/d2 of "
+                             f"each match, as cv2.BFMatcher.knnMatch(k=2) gives); or {classic}")
         m0 = m1 = None
-        if is_vsformer(method):
+        if prefix == "vsformer":
             if img0 is None or img1 is None:
-                raise VsmatchError(f"method {method} needs image1 and image2")
+                raise InputError(f"method {method} needs image1= and image2= (the network also "
+                                 f"sees both images); on points alone use a classic method, {classic}")
+            names = getattr(self.pruner, "side_inputs", ())
+            lacking = [k for k, v in (("ratio", ratios), ("mutual", mutual)) if k in names and v is None]
+            if lacking:
+                what = {"ratio": "ratios= (Lowe's ratio d1/d2 of each match)",
+                        "mutual": "mutual= (True where the match is also the nearest neighbour "
+                                  "from image 2 to image 1)"}
+                raise InputError(f"these weights read each match's {' and '.join(lacking)} as side "
+                                 f"inputs: pass {' and '.join(what[k] for k in lacking)} "
+                                 f"(docs/api.md); or {classic}")
             m0 = self.features(img0).model_image
             m1 = self.features(img1).model_image
+        nn = Matches.identity(n)
+        matches = Matches(nn.matches, nn.distances,
+                          nn.ratios if ratios is None else ratios,
+                          nn.mutual if mutual is None else mutual)
         return estimate_from_matches(
-            a.astype(np.float32), b.astype(np.float32), Matches.identity(len(a)), cam0, cam1,
+            a.astype(np.float32), b.astype(np.float32), matches, cam0, cam1,
             m0, m1, method=method, pruner=self.pruner if is_vsformer(method) else None,
             threshold=self.threshold, prob=self.prob, max_iters=self.max_iters,
         )
+
+
+def _per_match(values: Any, name: str, n: int, dtype) -> np.ndarray | None:
+    """An optional per-match array of length n (``ratios``, ``mutual``), checked."""
+    if values is None:
+        return None
+    v = np.asarray(values).reshape(-1)
+    if len(v) != n:
+        raise InputError(f"{name} has {len(v)} values for {n} matches")
+    if dtype is not bool and not np.isfinite(v.astype(np.float64)).all():
+        raise InputError(f"{name} must be finite numbers")
+    return v.astype(dtype)
 
 
 def _check_size(cam: Camera, size: tuple[int, int], which: int) -> None:
