@@ -74,3 +74,13 @@ def test_cli_default_is_the_library_default():
 
     opt = next(o for o in pair.params if o.name == "max_size")
     assert opt.default == DEFAULT_MAX_SIZE
+
+
+def test_training_caches_keep_their_own_default():
+    """dataset build / build-shared default to the size the shipped weights' caches used."""
+    from vsmatch.cli import dataset_build, dataset_build_shared
+    from vsmatch.training.build import TRAINING_MAX_SIZE
+
+    for cmd in (dataset_build, dataset_build_shared):
+        opt = next(o for o in cmd.params if o.name == "max_size")
+        assert opt.default == TRAINING_MAX_SIZE

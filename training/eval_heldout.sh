@@ -10,7 +10,7 @@
 W=${1:-default}
 OUT=${2:-out/eval_heldout}
 M=${3:-network}
-MS=${4:-2048}
+MS=${4:-1024}
 case "$M" in
   classic) M=ransac,magsac,accurate,poselib,ratio+ransac,ratio+magsac,ratio+accurate,ratio+poselib ;;
   network) M=vsformer,vsformer+ransac,vsformer+magsac,vsformer+accurate,vsformer+poselib ;;

@@ -173,11 +173,14 @@ def precision_option(command):
              "for these weights, else fp32.")(command)
 
 
-def max_size_option(command):
-    """--max-size: the longer side SIFT runs at (pair, batch, eval, dataset)."""
+def max_size_option(command=None, *, default: int = 1024):
+    """--max-size: the longer side SIFT runs at (pair, batch, eval, reconstruct, adapt: 1024 =
+    features.DEFAULT_MAX_SIZE; dataset: 2048 = training.build.TRAINING_MAX_SIZE; tests pin
+    both, spelled out here to keep the CLI import light)."""
+    if command is None:
+        return lambda cmd: max_size_option(cmd, default=default)
     return click.option(
-        # = features.DEFAULT_MAX_SIZE (a test pins it), spelled out to keep the CLI import light
-        "--max-size", default=2048, show_default=True, type=click.IntRange(min=0),
+        "--max-size", default=default, show_default=True, type=click.IntRange(min=0),
         help="Shrink an image whose longer side exceeds PX (cv2.INTER_AREA) before SIFT; "
              "keypoints and K stay in the original pixels. 0: full size.")(command)
 
@@ -426,7 +429,7 @@ def _progress_printer(label: str):
 @click.option("--exclude", default=None, help="Drop pairs where EITHER name matches this regex.")
 @click.option("--cache-dir", type=click.Path(path_type=Path), default=None,
               help="Keep SIFT features on disk between runs (.npz per image).")
-@max_size_option
+@max_size_option(default=2048)
 def dataset_build(pairs_file: Path, root: Path, out_file: Path, cameras: Path | None,
                   include: str | None, exclude: str | None, cache_dir: Path | None,
                   max_size: int) -> None:
@@ -464,7 +467,7 @@ def dataset_synth(out_file: Path, num_pairs: int, seed: int, workers: int, style
 @click.option("--data-root", default="../shared/data", show_default=True, type=click.Path(path_type=Path))
 @click.option("--out-dir", default="cache", show_default=True, type=click.Path(path_type=Path))
 @click.option("--cache-dir", type=click.Path(path_type=Path), default=None)
-@max_size_option
+@max_size_option(default=2048)
 def dataset_build_shared(data_root: Path, out_dir: Path, cache_dir: Path | None, max_size: int) -> None:
     """Build the documented train/val split of ../shared/data (vsmatch/training/split.py)."""
     from vsmatch.training.build import build_real

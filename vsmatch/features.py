@@ -33,11 +33,11 @@ from vsmatch.errors import FileSystemError, ImageError
 SIFT_NUM_FEATURES = 2000
 SIFT_CONTRAST_THRESHOLD = 1e-5
 MODEL_IMAGE_SIZE = (160, 120)  # (width, height), the official visual input size
-# Longer image side SIFT runs at (0: the full image). Measured on strecha_full (entry-P10 at
-# 3072x2048, docs/evaluation.md): at 2048 every method scored at least as well as on the
-# half-size copy, 1600 did not for the default method; 2048 is also above every training image
-# (fox, 1920), so the held-out split is unchanged, and it bounds SIFT's cost on big photos.
-DEFAULT_MAX_SIZE = 2048
+# Longer image side SIFT runs at (0: the full image). Chosen on the held-out split and
+# strecha_full together (docs/evaluation.md, "--max-size"): 1024 scored at least as well as
+# 1280, 1600 and 2048 for the default method and ratio+poselib on both, and SIFT's cost grows
+# with the pixels. Training caches keep their own default (vsmatch.training.build).
+DEFAULT_MAX_SIZE = 1024
 # Bump when anything that changes cached results changes (detector, image policy, resize).
 _CACHE_VERSION = 1
 

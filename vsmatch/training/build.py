@@ -21,7 +21,10 @@ import numpy as np
 from vsmatch.training.cache import PairRecord, make_record, write_cache
 from vsmatch.pairs import PairInfo, read_distortion_header, read_pairs
 from vsmatch.errors import InputError, VsmatchError
-from vsmatch.features import DEFAULT_MAX_SIZE
+
+# The longer side SIFT ran at for the shipped weights' training caches (every training image,
+# fox at 1920 px the largest, at full size); inference defaults to features.DEFAULT_MAX_SIZE.
+TRAINING_MAX_SIZE = 2048
 
 __all__ = ["filter_pairs", "build_real", "build_synth", "synth_one"]
 
@@ -60,7 +63,7 @@ def build_real(
     feature_cache: str | Path | None = None,
     min_matches: int = 64,
     progress: Progress | None = None,
-    max_size: int = DEFAULT_MAX_SIZE,
+    max_size: int = TRAINING_MAX_SIZE,
 ) -> tuple[Path, int, list[str]]:
     """Turn a pairs file with ground truth into a training cache.
 
