@@ -2,10 +2,12 @@
 
     python bench/pair_stages.py [--data ../shared/data] [--pair 0] [--repeat 5]
                                 [--method vsformer+poselib] [--threads 2] [--precision auto]
+                                [--backend auto|torch]
 
 Stages, each the median of --repeat runs in this process, in process CPU time (all threads;
-the steadier figure on a loaded machine) and wall time: load (import torch, the pruner; once,
-measured first), read, SIFT, model-image resize, NN matching, normalisation, the network at the
+the steadier figure on a loaded machine) and wall time: load (the pruner of ``--backend`` as
+``vsmatch pair`` gets it, ``vsmatch.runtime.get_pruner``: for torch ``import torch`` and
+``TorchPruner``, for auto onnxruntime and the cached graph; once, measured first), read, SIFT, model-image resize, NN matching, normalisation, the network at the
 pair's N, the robust stage on the kept matches and pose recovery.  ``features`` is read + SIFT +
 resize of both images through ``TwoViewEstimator.features_pair``, one after the other
 (--threads OpenCV threads) and side by side (one OpenCV thread per image); the two must give
@@ -71,7 +73,7 @@ sys.path.insert(0, {repo!r})
 import cv2, numpy as np
 from vsmatch.pipeline import TwoViewEstimator
 cv2.setNumThreads({threads})
-est = TwoViewEstimator(method={method!r})
+est = TwoViewEstimator(method={method!r}, backend={backend!r})
 p0, p1, K0, K1 = {p0!r}, {p1!r}, np.array({K0!r}), np.array({K1!r})
 if {after!r}:
     est.features_pair(p0, p1)  # features, then the network's load, then the rest
@@ -81,12 +83,13 @@ print(time.perf_counter() - t0)
 """
 
 
-def first_pair_seconds(after: bool, p0: Path, p1: Path, K0, K1, method: str, threads: int) -> float:
+def first_pair_seconds(after: bool, p0: Path, p1: Path, K0, K1, method: str, threads: int,
+                       backend: str) -> float:
     """Seconds from import to the first pose in a fresh process (see the module docstring)."""
     import subprocess
 
     code = FIRST_PAIR.format(repo=str(REPO), threads=threads, method=method, p0=str(p0), p1=str(p1),
-                             K0=K0.tolist(), K1=K1.tolist(), after=after)
+                             K0=K0.tolist(), K1=K1.tolist(), after=after, backend=backend)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
     return float(out.stdout.strip().splitlines()[-1])
@@ -100,21 +103,26 @@ def main() -> None:
     ap.add_argument("--method", default="vsformer+poselib")
     ap.add_argument("--threads", type=int, default=2, help="torch and OpenCV threads")
     ap.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"])
+    ap.add_argument("--backend", default="auto", choices=["auto", "torch"],
+                    help="the network's backend, as vsmatch pair's --backend (default: its default)")
     args = ap.parse_args()
 
     # Load first, before anything imports torch: what every `vsmatch pair` call pays.
-    c0, t0 = time.process_time(), time.perf_counter()
-    import torch
+    load = {}
+    if args.backend == "torch":
+        c0, t0 = time.process_time(), time.perf_counter()
+        import torch
 
-    load = {"import_torch": (time.perf_counter() - t0, time.process_time() - c0)}
+        load["import_torch"] = (time.perf_counter() - t0, time.process_time() - c0)
     from vsmatch.pipeline import TwoViewEstimator, parse_method
-    from vsmatch.runtime.torch_backend import TorchPruner
+    from vsmatch.runtime import get_pruner
     from vsmatch.side import side_array
 
     c0, t0 = time.process_time(), time.perf_counter()
-    pruner = TorchPruner("default", precision=args.precision)
+    pruner = get_pruner(args.backend, precision=args.precision)
     load["pruner"] = (time.perf_counter() - t0, time.process_time() - c0)
-    torch.set_num_threads(args.threads)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(args.threads)
     cv2.setNumThreads(args.threads)
     rob = parse_method(args.method)[1] if "+" in args.method else None
 
@@ -161,8 +169,7 @@ def main() -> None:
     x0, x1 = stage("normalize", lambda: (normalize_points(a, cam0), normalize_points(b, cam1)))
     xn = np.concatenate([x0, x1], axis=1).astype(np.float32)
     side = side_array(pruner.side_inputs, m.ratios, m.mutual, len(xn))
-    with torch.inference_mode():
-        pruner(xn, mi0, mi1, side=side)  # warm-up
+    pruner(xn, mi0, mi1, side=side)  # warm-up
     out = stage("network", lambda: pruner(xn, mi0, mi1, side=side))
     idx = np.sort(out.kept)
     if rob is not None:
@@ -197,7 +204,7 @@ def main() -> None:
     for _ in range(args.repeat):
         for mode in first:
             first[mode].append(first_pair_seconds(mode == "after", p0, p1, cam0.K, cam1.K,
-                                                  args.method, args.threads))
+                                                  args.method, args.threads, args.backend))
     first_s = {k: statistics.median(v) for k, v in first.items()}
     print(f"first pair in a fresh process: network loaded after SIFT {first_s['after']:.3f} s, "
           f"beside SIFT {first_s['beside']:.3f} s ({first_s['after'] / first_s['beside']:.2f}x)")
@@ -212,6 +219,7 @@ def main() -> None:
         "image_size": [int(img0.shape[1]), int(img0.shape[0])],
         "num_keypoints": [len(f0), len(f1)],
         "method": args.method,
+        "backend": pruner.backend, "backend_reason": pruner.backend_reason,
         "precision": pruner.precision, "precision_reason": pruner.precision_reason,
         "num_inliers": int(res.num_inliers),
         "pose_error_deg": round(pose_error_deg(res.R, res.t, T[:3, :3], T[:3, 3]), 4),
@@ -232,7 +240,8 @@ def main() -> None:
         "ratio_max_abs_diff": float(np.abs(ratio_bf - m.ratios).max()),
         "repeat": args.repeat, "threads": args.threads,
         "load_average": round(os.getloadavg()[0], 2),
-        "cv2": cv2.__version__, "torch": torch.__version__,
+        "cv2": cv2.__version__,
+        "torch": sys.modules["torch"].__version__ if "torch" in sys.modules else None,
     }
     from vsmatch.runtime.precision import cpu_description
 
