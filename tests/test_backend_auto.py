@@ -67,6 +67,18 @@ def test_weights_of_another_configuration_fall_back_to_torch(tmp_path: Path) -> 
     assert pruner.backend == "torch" and "does not fit" in pruner.backend_reason
 
 
+def test_no_onnx_package_falls_back_to_torch(monkeypatch) -> None:
+    """Filling the graph (an empty cache) needs the onnx package; without it, torch runs."""
+    import vsmatch.runtime.onnx_backend as ob
+
+    def no_onnx(*args):
+        raise ModuleNotFoundError("No module named 'onnx'")
+
+    monkeypatch.setattr(ob, "fill_weightless", no_onnx)
+    pruner = get_pruner("auto")
+    assert pruner.backend == "torch" and "onnx" in pruner.backend_reason
+
+
 def test_missing_weights_fail_as_with_torch(tmp_path: Path) -> None:
     from vsmatch.errors import WeightsError
 

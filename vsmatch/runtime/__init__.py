@@ -95,6 +95,8 @@ def get_pruner(backend: str = "auto", weights: str = "default", device: str = "c
                 pruner = OnnxPruner(WEIGHTLESS_GRAPH, weights=path)
             except WeightsError as exc:  # another configuration, or an unusable file
                 backend, reason = "torch", f"the weightless graph does not fit: {exc}"
+            except ImportError as exc:  # filling the graph needs the onnx package
+                backend, reason = "torch", f"cannot fill the weightless graph: {exc}"
             else:
                 pruner.backend, pruner.backend_reason = "onnx", reason
                 return pruner
