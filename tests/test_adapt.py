@@ -4,12 +4,17 @@ unit tests of the pair selection, the held-out draw and the replay mix."""
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import run_cli
+from conftest import REPO_ROOT, run_cli
 from vsmatch.adapt import finetune, pairs
 
 ENTRY = "strecha/entry-P10/images"
@@ -25,20 +30,54 @@ def link_images(src: Path, dest: Path, names: list[str]) -> Path:
     return dest
 
 
+def start_cli(*args: object) -> subprocess.Popen:
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return subprocess.Popen([sys.executable, "-m", "vsmatch.cli", *map(str, args)], cwd=str(REPO_ROOT),
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+
+
 @pytest.fixture(scope="module")
 def adapted(shared_data, tmp_path_factory):
+    """One adaptation run three times: Ctrl-C (SIGINT) once fine-tuning has saved its first
+    state, a rerun that finishes, and a rerun that finds everything done."""
     root = tmp_path_factory.mktemp("adapt")
     photos = link_images(shared_data / ENTRY, root / "photos", NAMES)
     k = root / "K.txt"
     k.write_text(K_LINE)
     out = root / "out"
     args = ("adapt", photos, "--out", out, "--K", k, *ARGS)
+    proc = start_cli(*args)
+    interrupted = False
+    try:
+        t_end = time.monotonic() + 600
+        while time.monotonic() < t_end and proc.poll() is None:
+            if (out / "train" / "state.pt").is_file():
+                os.killpg(proc.pid, signal.SIGINT)
+                interrupted = True
+                break
+            time.sleep(0.05)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=60)
+    cut = {"returncode": proc.returncode, "stderr": err, "interrupted": interrupted,
+           "state": _state_step(out)}
     first = run_cli(*args)
     assert first.returncode == 0, first.stderr
     timings = json.loads((out / "timings.json").read_text())
     second = run_cli(*args)
-    return {"root": root, "photos": photos, "out": out, "K": k, "first": first, "second": second,
-            "timings": timings, "args": args}
+    return {"root": root, "photos": photos, "out": out, "K": k, "cut": cut, "first": first,
+            "second": second, "timings": timings, "args": args}
+
+
+def _state_step(out: Path) -> int | None:
+    import torch
+
+    p = out / "train" / "state.pt"
+    return int(torch.load(p, map_location="cpu", weights_only=True)["step"]) if p.is_file() else None
 
 
 def _pairs(path: Path) -> list[list[str]]:
@@ -127,6 +166,21 @@ def test_report_has_every_figure(adapted):
     assert "AUC@5" in md and "registered" in md
 
 
+def test_ctrl_c_saves_the_training_state_and_a_rerun_continues(adapted):
+    cut = adapted["cut"]
+    assert cut["interrupted"], "the run ended before fine-tuning saved a state"
+    assert cut["returncode"] == 130, cut["stderr"]
+    last = cut["stderr"].strip().splitlines()[-1]
+    assert last.startswith("error: ") and "rerun the same command" in last, cut["stderr"]
+    assert "Traceback" not in cut["stderr"]
+    r = adapted["first"].stderr
+    for stage in ("reconstruct", "pairs", "evaluate before"):
+        assert f"{stage}: done before, kept" in r, r
+    assert "fine-tune: done before" not in r
+    rep = json.loads((adapted["out"] / "report.json").read_text())
+    assert rep["training"]["steps"] >= cut["state"] >= 0
+
+
 def test_rerun_resumes_every_stage(adapted):
     r = adapted["second"]
     assert r.returncode == 0, r.stderr
@@ -161,7 +215,7 @@ def test_adapted_weights_export_to_onnx(adapted, tmp_path):
     assert (tmp_path / "a.onnx").stat().st_size > 1_000_000
 
 
-@pytest.mark.parametrize("case", ["one_photo", "unreadable", "bad_weights"])
+@pytest.mark.parametrize("case", ["one_photo", "unreadable", "bad_weights", "too_few_registered"])
 def test_bad_input_is_one_line(case, tmp_path, shared_data):
     photos = tmp_path / "photos"
     extra: list[str] = []
@@ -172,6 +226,12 @@ def test_bad_input_is_one_line(case, tmp_path, shared_data):
         photos.mkdir()
         for i in range(5):
             (photos / f"{i}.jpg").write_bytes(b"not a photo")
+        want = 3
+    elif case == "too_few_registered":  # 3 photos and a broken file: a model of 3 < 4
+        link_images(shared_data / ENTRY, photos, NAMES[:3])
+        (photos / "broken.jpg").write_bytes(b"not a photo")
+        extra = ["--K", tmp_path / "K.txt", "--minutes", "0.1"]
+        (tmp_path / "K.txt").write_text(K_LINE)
         want = 3
     else:
         link_images(shared_data / ENTRY, photos, NAMES[:4])
