@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from vsmatch.errors import InputError, Interrupted
+from vsmatch.features import DEFAULT_MAX_SIZE
 
 from . import finetune, pairs, reconstruct, report
 
@@ -37,7 +38,7 @@ class AdaptSettings:
     weights: str = "default"
     holdout: float = pairs.HOLDOUT
     seed: int = pairs.SEED
-    max_size: int = 2048
+    max_size: int = DEFAULT_MAX_SIZE  # the inference front end the adapted weights will run behind
     replay: str = finetune.REPLAY
     minutes: float = MINUTES
     workers: int = WORKERS
