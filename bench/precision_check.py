@@ -36,6 +36,7 @@ import torch  # noqa: E402
 
 from vsmatch import evaluate as ev  # noqa: E402
 from vsmatch.model import DEFAULT_WEIGHTS  # noqa: E402
+from vsmatch.pairs import read_pairs  # noqa: E402
 from vsmatch.runtime.precision import (CHECKS_FILE, check_passes, cpu_description, kept_agreement,  # noqa: E402
                                        weights_digest)
 from vsmatch.runtime.torch_backend import TorchPruner  # noqa: E402
@@ -71,7 +72,7 @@ def run(data: Path, weights: str, precision: str, cache_dir: str, max_pairs: int
     records: dict[str, list] = {k: [] for k in rec}
     for name, folder, pattern in HELD_OUT:
         root = data / folder
-        pairs = ev.select_pairs(ev.read_pairs(root / "pairs_gt.txt"), pattern, 1, max_pairs)
+        pairs = ev.select_pairs(read_pairs(root / "pairs_gt.txt"), pattern, 1, max_pairs)
         for label, pruner in rec.items():
             settings = ev.EvalSettings(methods=[METHOD], weights=weights, cache_dir=cache_dir,
                                        dist=ev.resolve_distortion(root / "pairs_gt.txt", root, None),

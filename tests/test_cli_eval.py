@@ -77,8 +77,8 @@ def test_eval_errors_are_one_line(tmp_path: Path, shared_data: Path) -> None:
 
 
 def test_cli_default_methods_are_the_evaluate_defaults() -> None:
-    from vsmatch.cli import eval_cmd
+    from vsmatch.cli import main
     from vsmatch.evaluate import DEFAULT_METHODS
 
-    opt = next(p for p in eval_cmd.params if p.name == "methods")
+    opt = next(p for p in main.commands["eval"].params if p.name == "methods")
     assert opt.default == ",".join(DEFAULT_METHODS)

@@ -52,11 +52,9 @@ def test_method_is_validated_case_insensitively_like_the_api(example_pair: Path)
 
 def test_help_texts() -> None:
     import vsmatch
-    from vsmatch.cli import _DEFAULT_METHOD_NAME
     from vsmatch.evaluate import DEFAULT_METHODS
     from vsmatch.pipeline import DEFAULT_METHOD, METHODS
 
-    assert _DEFAULT_METHOD_NAME == DEFAULT_METHOD
     for cmd in ("pair", "batch", "reconstruct"):
         code, out = invoke(cmd, "--help")
         assert code == 0 and f"(default: {DEFAULT_METHOD})" in " ".join(out.split()), out

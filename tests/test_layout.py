@@ -59,15 +59,84 @@ def _within(module, prefixes):
     return any(module == p or module.startswith(p + ".") for p in prefixes)
 
 
-#: The command-line layer and the commands that train (train, dataset, adapt) are the only
-#: modules outside vsmatch.training that may import it.
-TRAINING_USERS = ("vsmatch.cli", "vsmatch.adapt")
+#: The layers (docs/architecture.md). The inference core knows nothing above it; applications
+#: use the core and each other's package interface only (``vsmatch.batch``, not
+#: ``vsmatch.batch.run``); the CLI sits on top; training is its own subpackage.
+CORE = ("vsmatch.camera", "vsmatch.errors", "vsmatch.features", "vsmatch.files", "vsmatch.geometry",
+        "vsmatch.methods", "vsmatch.model", "vsmatch.pairs", "vsmatch.pipeline", "vsmatch.result",
+        "vsmatch.robust", "vsmatch.runtime", "vsmatch.side", "vsmatch.threads")
+APPLICATIONS = ("vsmatch.adapt", "vsmatch.batch", "vsmatch.colmap", "vsmatch.evaluate", "vsmatch.export",
+                "vsmatch.viz")
+#: The worker pools batch and eval share: an application module every application may use.
+SHARED_APPLICATION = ("vsmatch.parallel",)
+CLI = ("vsmatch.cli",)
+TRAINING = ("vsmatch.training",)
+#: The commands that train (train, dataset, adapt) are the only modules outside vsmatch.training
+#: that may import it.
+TRAINING_USERS = ("vsmatch.cli.training", "vsmatch.cli.adapt", "vsmatch.adapt")
+MAX_LINES = 600
+
+
+def _layer(module):
+    for name, prefixes in (("core", CORE), ("application", APPLICATIONS + SHARED_APPLICATION), ("cli", CLI),
+                           ("training", TRAINING)):
+        if _within(module, prefixes):
+            return name
+    return "core" if module == "vsmatch" else None
+
+
+def _application(module):
+    """The application package a module belongs to (vsmatch.batch for vsmatch.batch.run)."""
+    return next((p for p in APPLICATIONS if _within(module, (p,))), None)
+
+
+def test_every_module_has_a_layer():
+    assert not [m for m in MODULES if _layer(m) is None], "add the module to a layer of tests/test_layout.py"
+
+
+def test_core_imports_no_application_cli_or_training():
+    offenders = sorted(f"{m} -> {t}" for m, targets in GRAPH.items() if _layer(m) == "core"
+                       for t in targets if _layer(t) != "core")
+    assert not offenders, offenders
+
+
+def test_applications_use_each_other_only_through_their_package():
+    offenders = []
+    for m, targets in GRAPH.items():
+        own = _application(m)
+        if _layer(m) != "application":
+            continue
+        for t in targets:
+            other = _application(t)
+            if _layer(t) == "cli" or (other is not None and other != own and t != other):
+                offenders.append(f"{m} -> {t}")
+    assert not offenders, offenders
 
 
 def test_only_training_commands_reach_the_training_package():
-    offenders = sorted(f"{m} -> {t}" for m, targets in GRAPH.items() if not _within(m, ("vsmatch.training",))
-                       and not _within(m, TRAINING_USERS) for t in targets if _within(t, ("vsmatch.training",)))
+    offenders = sorted(f"{m} -> {t}" for m, targets in GRAPH.items() if not _within(m, TRAINING)
+                       and not _within(m, TRAINING_USERS) for t in targets if _within(t, TRAINING))
     assert not offenders, offenders
+
+
+def test_training_imports_no_cli():
+    offenders = sorted(f"{m} -> {t}" for m, targets in GRAPH.items() if _within(m, TRAINING)
+                       for t in targets if _within(t, CLI))
+    assert not offenders, offenders
+
+
+def test_no_module_over_600_lines():
+    long = {m: n for m, p in MODULES.items() if (n := len(p.read_text().splitlines())) > MAX_LINES}
+    assert not long, long
+
+
+def test_layer_rules_find_offences():
+    """The rules above can fail: a core module importing an application, an application reaching
+    into another's module, and a command outside the training ones reaching training are found."""
+    assert _layer("vsmatch.pipeline") == "core" and _layer("vsmatch.batch.run") == "application"
+    assert _application("vsmatch.colmap.report") == "vsmatch.colmap"
+    assert _within("vsmatch.cli.pose", CLI) and not _within("vsmatch.cli.pose", TRAINING_USERS)
+    assert _within("vsmatch.training.train", TRAINING) and not _within("vsmatch.trainingx", TRAINING)
 
 
 def _imports(path):

@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import os
 
-# OpenMP threads that spin while waiting starve every other process on a small shared machine
-# (measured: a pair at N=2000 took 1.5-6 s instead of 0.35 s with two spinning threads).
+# OpenMP threads that spin while waiting starve every other process on a small shared machine:
+# a pair ran several times slower beside two spinning threads (docs/experiments.md).
 # Only effective before torch is first imported, hence here, before anything else.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 

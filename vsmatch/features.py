@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from vsmatch.errors import FileSystemError, ImageError
+from vsmatch.runtime.precision import cpu_identity
 
 SIFT_NUM_FEATURES = 2000
 SIFT_CONTRAST_THRESHOLD = 1e-5
@@ -283,13 +284,12 @@ def detect(img_rgb: np.ndarray, num_features: int = SIFT_NUM_FEATURES, max_size:
 
 
 # A pair's two SIFT runs: side by side (one OpenCV thread each) or one after the other (OpenCV's
-# own threads), by CPU (vendor, family, model) as ``bench/pair_stages.py`` measured them on a
-# 1536x1024 pair with 2 cores (docs/benchmarks.md). Which wins belongs to the machine: OpenCV
-# split one image over the Intel Xeon's two threads only partly, while on the AMD EPYC it split
-# it well (0.62 -> 0.32 s) and two image pyramids at once ran slower than one after the other.
+# own threads). Which is faster depends on how well OpenCV splits one image over the cores, so
+# it is recorded per CPU (vendor, family, model) that ``bench/pair_stages.py`` has measured
+# (docs/benchmarks.md); any other CPU runs them one after the other.
 SIFT_SIDE_BY_SIDE = {
-    ("GenuineIntel", 6, 167): True,  # side by side 0.41 s, one after the other 0.48 s
-    ("AuthenticAMD", 25, 1): False,  # side by side 0.88 s, one after the other 0.72 s
+    ("GenuineIntel", 6, 167): True,  # measured faster side by side
+    ("AuthenticAMD", 25, 1): False,  # measured faster one after the other
 }
 
 
@@ -298,14 +298,12 @@ def sift_schedule(identity: tuple[str, int, int] | None = None,
     """Whether a pair's two SIFT runs go side by side here, and why (for reports).
 
     Only on two or more CPUs of a kind measured to gain from it (``SIFT_SIDE_BY_SIDE``); any
-    other CPU runs them one after the other with OpenCV's threads, which is never far behind
-    (0.48 against 0.41 s where side by side won).
+    other CPU runs them one after the other with OpenCV's threads, which was never far behind
+    where side by side won (docs/benchmarks.md).
     """
     if ((os.cpu_count() or 1) if cpus is None else cpus) < 2:
         return False, "one CPU: one after the other"
     if identity is None:
-        from vsmatch.runtime.precision import cpu_identity  # the CPU introspection lives there
-
         identity = cpu_identity()
     if identity is None:
         return False, "CPU unknown: one after the other (OpenCV's threads)"

@@ -2,10 +2,12 @@
 
 Results (.npz, JSON), reports, drawings and COLMAP text files go through
 :func:`write_bytes_atomic`, so a killed run never leaves a half-written file behind (the ONNX
-export and the COLMAP database write their own temp files the same way).
+export and the COLMAP database write their own temp files the same way). ``weights_digest``:
+the SHA-256 that identifies a weights file (export metadata, conversions, precision records).
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import tempfile
@@ -13,7 +15,7 @@ from pathlib import Path
 
 from vsmatch.errors import FileSystemError
 
-__all__ = ["write_bytes_atomic", "current_umask", "user_cache_dir"]
+__all__ = ["write_bytes_atomic", "current_umask", "user_cache_dir", "weights_digest"]
 
 
 def user_cache_dir(sub: str) -> Path | None:
@@ -68,3 +70,13 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
         except OSError:
             pass
         raise FileSystemError(f"cannot write {p}: {exc.strerror or exc}", exc.errno) from None
+
+
+def weights_digest(path) -> str:
+    """SHA-256 (hex) of a weights file: what export metadata, conversion metadata and the
+    precision check records identify weights by."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

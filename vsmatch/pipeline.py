@@ -3,20 +3,7 @@
 Everything that estimates a pose (the CLI, the Python API, batch and evaluation) goes
 through :class:`TwoViewEstimator` or :func:`estimate_from_matches`.
 
-Methods (``METHODS``):
-
-* ``ransac``, ``magsac``, ``accurate``, ``poselib``: the classic estimator on all M
-  nearest-neighbour matches.
-* ``ratio+X``: Lowe's ratio test (d1/d2 < 0.8) on the NN matches, then X on the survivors,
-  in increasing ratio order.
-* ``vsformer``: the network's own E (weighted eight-point); inliers are the matches whose
-  squared symmetric epipolar distance under that E is below (threshold_px / f)² with f the
-  mean focal length of both cameras (the pixel threshold converted to normalised units and
-  squared, because the distance is squared).
-* ``vsformer+X``: robust method X on the matches the network keeps, in score order; the
-  inlier mask is mapped back to all M input matches.
-
-R, t always come from E with the cheirality check (``geometry.pose_from_essential``) over the
+Methods: :mod:`vsmatch.methods`. R, t always come from E with the cheirality check (``geometry.pose_from_essential``) over the
 inliers. ``PoseResult.scores`` are the network's per-match probabilities for vsformer
 methods; classic methods have no score and report their inlier mask as 1.0 / 0.0.
 """
@@ -25,12 +12,12 @@ from __future__ import annotations
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from vsmatch import robust
+from vsmatch import robust, runtime
 from vsmatch.camera import Camera, CameraLike, as_camera, normalize_points
 from vsmatch.camera.exif import CameraGuess, guess_camera
 from vsmatch.camera.selfcal import refit_focals, unknown_focals
@@ -53,150 +40,22 @@ from vsmatch.features import (
     sift_schedule,
     to_rgb_uint8,
 )
-from vsmatch.geometry import fundamental_from_essential, pose_from_essential
+from vsmatch.geometry import pose_from_essential
+from vsmatch.methods import CLASSIC_METHODS, DEFAULT_METHOD, LOWE_RATIO, METHODS, is_vsformer, parse_method
+from vsmatch.result import PoseResult
 from vsmatch.side import side_array
 from vsmatch.threads import fixed_opencv_threads
 
-# The method used when none is given (CLI, API, batch): the shipped weights' pruning, then
-# PoseLib's LO-RANSAC on the kept matches.  Held out (vsmatch/weights/MODEL_CARD.md) it had the
-# best AUC@5 of every method on every source; the network's E alone is not yet good enough.
-DEFAULT_METHOD = "vsformer+poselib"
+#: The flow, and the method grammar and result type it re-exports (``vsmatch.methods``,
+#: ``vsmatch.result``).
+__all__ = ["CLASSIC_METHODS", "DEFAULT_METHOD", "LOWE_RATIO", "METHODS", "MIN_MATCHES", "PoseResult",
+           "TwoViewEstimator", "check_baseline", "default_pruner", "estimate_from_matches", "estimate_pose",
+           "estimate_with_guesses", "is_vsformer", "parse_method"]
 
-CLASSIC_METHODS = robust.METHODS
-METHODS = (
-    *CLASSIC_METHODS,
-    *(f"ratio+{m}" for m in CLASSIC_METHODS),
-    "vsformer",
-    *(f"vsformer+{m}" for m in CLASSIC_METHODS),
-)
-LOWE_RATIO = 0.8
 MIN_MATCHES = 8
 # Identical images: nearly every NN match maps a keypoint onto itself.
 _STATIC_PX = 0.5
 _STATIC_FRACTION = 0.8
-
-
-def parse_method(method: str) -> tuple[str, str | None]:
-    """'magsac' -> ('', 'magsac'); 'ratio+magsac' -> ('ratio', 'magsac');
-    'vsformer' -> ('vsformer', None); 'vsformer+poselib' -> ('vsformer', 'poselib')."""
-    m = str(method).strip().lower()
-    if m not in METHODS:
-        raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    if m == "vsformer":
-        return "vsformer", None
-    if "+" in m:
-        pre, rob = m.split("+", 1)
-        return pre, rob
-    return "", m
-
-
-def is_vsformer(method: str) -> bool:
-    return parse_method(method)[0] == "vsformer"
-
-
-@dataclass
-class PoseResult:
-    """The pose of one pair and what led to it.
-
-    R (3, 3), t (3,) unit (x2 = R x1 + t), E (3, 3); inliers (M,) bool and scores (M,) float32
-    per input match; keypoints0 (N0, 2), keypoints1 (N1, 2) float32 pixels; matches (M, 2)
-    int64; timings: seconds per stage.
-    """
-
-    R: np.ndarray
-    t: np.ndarray
-    E: np.ndarray
-    inliers: np.ndarray
-    scores: np.ndarray
-    keypoints0: np.ndarray
-    keypoints1: np.ndarray
-    matches: np.ndarray
-    method: str
-    threshold: float
-    timings: dict[str, float] = field(default_factory=dict)
-    ratios: np.ndarray | None = None
-    mutual: np.ndarray | None = None
-    image_size0: tuple[int, int] | None = None
-    image_size1: tuple[int, int] | None = None
-    # The intrinsics used (see vsmatch/camera/): K (3, 3) of each image, where each came
-    # from ('file', 'exif', 'estimated', 'prior'), the warnings of the focal-length estimation,
-    # and the matches the robust stage saw (M,) bool (the network's kept set, the ratio test's
-    # survivors, or all matches), from which a focal length is estimated.
-    K0: np.ndarray | None = None
-    K1: np.ndarray | None = None
-    K0_source: str = "file"
-    K1_source: str = "file"
-    warnings: list[str] = field(default_factory=list)
-    candidates: np.ndarray | None = None
-
-    @property
-    def F(self) -> np.ndarray | None:
-        """Fundamental matrix (3, 3), F = K1⁻ᵀ E K0⁻¹ (x1ᵀ F x0 = 0 in undistorted pixels),
-        unit Frobenius norm; None when the K are unknown."""
-        if self.K0 is None or self.K1 is None:
-            return None
-        return fundamental_from_essential(self.E, self.K0, self.K1)
-
-    @property
-    def num_matches(self) -> int:
-        return int(self.matches.shape[0])
-
-    @property
-    def num_inliers(self) -> int:
-        return int(self.inliers.sum())
-
-    @property
-    def T_0to1(self) -> np.ndarray:
-        """(4, 4) [R | t] (translation of unit length)."""
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = self.R, self.t
-        return T
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict with the documented keys (see README "Formats")."""
-        d: dict[str, Any] = {
-            "method": self.method,
-            "R": self.R.tolist(),
-            "t": self.t.reshape(3).tolist(),
-            "E": self.E.tolist(),
-            "threshold": float(self.threshold),
-            "num_matches": self.num_matches,
-            "num_inliers": self.num_inliers,
-            "timings": {k: float(v) for k, v in self.timings.items()},
-            "image_size0": list(self.image_size0) if self.image_size0 else None,
-            "image_size1": list(self.image_size1) if self.image_size1 else None,
-            "K0": None if self.K0 is None else np.asarray(self.K0).tolist(),
-            "K1": None if self.K1 is None else np.asarray(self.K1).tolist(),
-            "K0_source": self.K0_source,
-            "K1_source": self.K1_source,
-            "F": None if self.F is None else self.F.tolist(),
-            "warnings": list(self.warnings),
-            "keypoints0": np.round(self.keypoints0.astype(np.float64), 3).tolist(),
-            "keypoints1": np.round(self.keypoints1.astype(np.float64), 3).tolist(),
-            "matches": self.matches.tolist(),
-            "scores": [float(s) for s in self.scores],
-            "inliers": [bool(b) for b in self.inliers],
-        }
-        return d
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        """The same content as numpy arrays (for .npz)."""
-        return {
-            "R": self.R, "t": self.t.reshape(3), "E": self.E,
-            "keypoints0": self.keypoints0, "keypoints1": self.keypoints1,
-            "matches": self.matches, "scores": self.scores.astype(np.float32),
-            "inliers": self.inliers.astype(bool),
-            "ratios": (self.ratios if self.ratios is not None
-                       else np.full(self.num_matches, np.nan, np.float32)),
-            "mutual": (self.mutual if self.mutual is not None
-                       else np.zeros(self.num_matches, bool)),
-            "method": np.array(self.method), "threshold": np.array(float(self.threshold)),
-            "num_matches": np.array(self.num_matches), "num_inliers": np.array(self.num_inliers),
-            **({} if self.K0 is None or self.K1 is None else {
-                "K0": np.asarray(self.K0, np.float64), "K1": np.asarray(self.K1, np.float64),
-                "F": self.F}),
-            "K0_source": np.array(self.K0_source), "K1_source": np.array(self.K1_source),
-        }
 
 
 class _Timer:
@@ -218,12 +77,10 @@ def default_pruner(backend: str = "auto", weights: str = "default", device: str 
                    onnx: str | None = None, precision: str = "auto"):
     """One pruner per configuration per process (loading weights is not free).
     precision: "auto", "fp32" or "bf16" (``vsmatch.runtime.precision``)."""
-    from vsmatch.runtime import get_pruner
-
     key = (backend, str(weights), device, onnx, precision)
     if key not in _PRUNERS:
-        _PRUNERS[key] = get_pruner(backend=backend, weights=weights, device=device, onnx=onnx,
-                                   precision=precision)
+        _PRUNERS[key] = runtime.get_pruner(backend=backend, weights=weights, device=device, onnx=onnx,
+                                           precision=precision)
     return _PRUNERS[key]
 
 
@@ -236,6 +93,95 @@ def check_baseline(p0: np.ndarray, p1: np.ndarray) -> None:
             f"no baseline: {100 * frac:.0f}% of the {len(disp)} matches move less than "
             f"{_STATIC_PX} px (are the two images identical?)"
         )
+
+
+def _check_matches(mi: np.ndarray) -> None:
+    """TooFewMatchesError unless the (M, 2) matches use at least MIN_MATCHES keypoints of each
+    image: M nearest-neighbour matches that land on fewer distinct keypoints (a tiny or nearly
+    blank image) constrain E no more than those few points do, and an estimator would still
+    "succeed" on them with a meaningless pose."""
+    M = len(mi)
+    if M < MIN_MATCHES:
+        raise TooFewMatchesError(f"only {M} matches; at least {MIN_MATCHES} are needed")
+    for which in (0, 1):
+        distinct = len(np.unique(mi[:, which]))
+        if distinct < MIN_MATCHES:
+            raise TooFewMatchesError(
+                f"the {M} matches use only {distinct} distinct keypoints of image {which}; "
+                f"at least {MIN_MATCHES} are needed"
+            )
+
+
+@dataclass
+class _Estimate:
+    """What a method's stages give for M matches: E (None: no solution), the inliers (M,) bool,
+    the candidates the robust stage saw (M,) bool, and for the network its scores (M,) and
+    squared epipolar distances (M,) under its own E."""
+
+    E: np.ndarray | None
+    inliers: np.ndarray
+    candidates: np.ndarray
+    scores: np.ndarray | None = None
+    epi: np.ndarray | None = None
+
+
+def _mask(M: int, idx: np.ndarray) -> np.ndarray:
+    m = np.zeros(M, bool)
+    m[idx] = True
+    return m
+
+
+def _classic(p0, p1, cam0, cam1, rob, kw, timings) -> _Estimate:
+    """A classic estimator on all M matches."""
+    with _Timer(timings, "robust"):
+        E, inliers = robust.estimate_essential(p0, p1, cam0, cam1, rob, **kw)
+    return _Estimate(E, inliers, np.ones(len(p0), bool))
+
+
+def _on_subset(idx, p0, p1, cam0, cam1, rob, kw, timings) -> tuple[np.ndarray | None, np.ndarray]:
+    """The robust estimator on the matches ``idx`` -> (E, inliers (M,) bool)."""
+    with _Timer(timings, "robust"):
+        E, m = robust.estimate_essential(p0[idx], p1[idx], cam0, cam1, rob, **kw)
+    return E, _mask(len(p0), idx[m])
+
+
+def _ratio(p0, p1, matches, cam0, cam1, rob, ratio, kw, timings) -> _Estimate:
+    """Lowe's ratio test, then the robust estimator on the survivors in increasing ratio."""
+    r = np.asarray(matches.ratios, np.float64).reshape(len(p0))
+    idx = np.flatnonzero(r < ratio)
+    idx = idx[np.argsort(r[idx], kind="stable")]
+    if len(idx) < MIN_MATCHES:
+        raise TooFewMatchesError(
+            f"only {len(idx)} matches pass the ratio test; at least {MIN_MATCHES} are needed"
+        )
+    E, inliers = _on_subset(idx, p0, p1, cam0, cam1, rob, kw, timings)
+    return _Estimate(E, inliers, _mask(len(p0), idx))
+
+
+def _network(p0, p1, x0n, x1n, matches, cam0, cam1, model_imgs, pruner, rob, kw, timings) -> _Estimate:
+    """The network scores every match and keeps some; its own E (rob None: inliers under the
+    threshold), or the robust estimator on what it kept."""
+    M = len(p0)
+    xn = np.concatenate([x0n, x1n], axis=1).astype(np.float32)
+    names = getattr(pruner, "side_inputs", ())
+    side = side_array(names, matches.ratios, matches.mutual, M)
+    with _Timer(timings, "prune"):
+        out = pruner(xn, *model_imgs, side=side) if names else pruner(xn, *model_imgs)
+    scores = np.asarray(out.scores, np.float32).reshape(M)
+    epi = np.asarray(out.epi, np.float64).reshape(M)
+    kept = np.asarray(out.kept, np.int64).reshape(-1)
+    if rob is None:
+        thr_n = float(kw["threshold"]) / robust.mean_focal(cam0, cam1)
+        E = np.asarray(out.E, np.float64).reshape(3, 3)
+        return _Estimate(E, epi < thr_n**2, _mask(M, kept), scores, epi)
+    # In input order, not the network's: kept sets equal up to the order of exact score ties
+    # (duplicate SIFT keypoints; onnxruntime and PyTorch break ties differently) then give the
+    # robust stage the same input.
+    idx = np.sort(kept)
+    if len(idx) < robust.MIN_POINTS:
+        raise TooFewMatchesError(f"the network kept only {len(idx)} matches")
+    E, inliers = _on_subset(idx, p0, p1, cam0, cam1, rob, kw, timings)
+    return _Estimate(E, inliers, _mask(M, kept), scores, epi)
 
 
 def estimate_from_matches(
@@ -265,95 +211,43 @@ def estimate_from_matches(
     method = str(method).strip().lower()
     timings = {} if timings is None else timings
     mi = np.asarray(matches.matches, np.int64).reshape(-1, 2)
+    _check_matches(mi)
     M = len(mi)
-    if M < MIN_MATCHES:
-        raise TooFewMatchesError(f"only {M} matches; at least {MIN_MATCHES} are needed")
-    # M nearest-neighbour matches that land on fewer than 8 distinct keypoints (a tiny or nearly
-    # blank image) constrain E no more than those few points do; an estimator would still
-    # "succeed" on them with a meaningless pose.
-    for which in (0, 1):
-        distinct = len(np.unique(mi[:, which]))
-        if distinct < MIN_MATCHES:
-            raise TooFewMatchesError(
-                f"the {M} matches use only {distinct} distinct keypoints of image {which}; "
-                f"at least {MIN_MATCHES} are needed"
-            )
     k0 = np.asarray(kpts0, np.float32).reshape(-1, 2)
     k1 = np.asarray(kpts1, np.float32).reshape(-1, 2)
     p0 = k0[mi[:, 0]].astype(np.float64)
     p1 = k1[mi[:, 1]].astype(np.float64)
     check_baseline(p0, p1)
-
     with _Timer(timings, "normalize"):
         x0n = normalize_points(p0, cam0)
         x1n = normalize_points(p1, cam1)
 
     kw = dict(threshold=threshold, prob=prob, max_iters=max_iters)
-    inliers = np.zeros(M, bool)
-    candidates = np.ones(M, bool)
-    scores: np.ndarray | None = None
     if prefix == "vsformer":
         if model_img0 is None or model_img1 is None:
             raise VsmatchError(f"method {method} needs both images (the network's visual input)")
-        if pruner is None:
-            pruner = default_pruner()
-        xn = np.concatenate([x0n, x1n], axis=1).astype(np.float32)
-        names = getattr(pruner, "side_inputs", ())
-        side = side_array(names, matches.ratios, matches.mutual, M)
-        with _Timer(timings, "prune"):
-            out = pruner(xn, model_img0, model_img1, side=side) if names else pruner(xn, model_img0, model_img1)
-        scores = np.asarray(out.scores, np.float32).reshape(M)
-        candidates = np.zeros(M, bool)
-        candidates[np.asarray(out.kept, np.int64).reshape(-1)] = True
-        if rob is None:
-            E = np.asarray(out.E, np.float64).reshape(3, 3)
-            thr_n = float(threshold) / robust.mean_focal(cam0, cam1)
-            inliers = np.asarray(out.epi, np.float64).reshape(M) < thr_n**2
-        else:
-            # In input order, not the network's: kept sets equal up to the order of exact score
-            # ties (duplicate SIFT keypoints; onnxruntime and PyTorch break ties differently)
-            # then give the robust stage the same input.
-            idx = np.sort(np.asarray(out.kept, np.int64).reshape(-1))
-            if len(idx) < robust.MIN_POINTS:
-                raise TooFewMatchesError(f"the network kept only {len(idx)} matches")
-            with _Timer(timings, "robust"):
-                E, m = robust.estimate_essential(p0[idx], p1[idx], cam0, cam1, rob, **kw)
-            inliers[idx[m]] = True
+        est = _network(p0, p1, x0n, x1n, matches, cam0, cam1, (model_img0, model_img1),
+                       default_pruner() if pruner is None else pruner, rob, kw, timings)
     elif prefix == "ratio":
-        r = np.asarray(matches.ratios, np.float64).reshape(M)
-        idx = np.flatnonzero(r < ratio)
-        idx = idx[np.argsort(r[idx], kind="stable")]
-        if len(idx) < MIN_MATCHES:
-            raise TooFewMatchesError(
-                f"only {len(idx)} matches pass the ratio test; at least {MIN_MATCHES} are needed"
-            )
-        candidates = np.zeros(M, bool)
-        candidates[idx] = True
-        with _Timer(timings, "robust"):
-            E, m = robust.estimate_essential(p0[idx], p1[idx], cam0, cam1, rob, **kw)
-        inliers[idx[m]] = True
+        est = _ratio(p0, p1, matches, cam0, cam1, rob, ratio, kw, timings)
     else:
-        with _Timer(timings, "robust"):
-            E, inliers = robust.estimate_essential(p0, p1, cam0, cam1, rob, **kw)
-    if E is None:
+        est = _classic(p0, p1, cam0, cam1, rob, kw, timings)
+    if est.E is None:
         raise EstimationError(f"{method} found no essential matrix for this pair")
 
     with _Timer(timings, "pose"):
-        vote = inliers
-        if vote.sum() < robust.MIN_POINTS and prefix == "vsformer":
+        vote = est.inliers
+        if vote.sum() < robust.MIN_POINTS and est.epi is not None:
             # Too few under the threshold: let the most epipolar-consistent tenth vote.
-            epi = np.asarray(out.epi, np.float64).reshape(M)
-            vote = np.zeros(M, bool)
-            vote[np.argsort(epi)[: max(robust.MIN_POINTS, M // 10)]] = True
-        R, t, _ = pose_from_essential(E, x0n, x1n, mask=vote)
-    if scores is None:
-        scores = inliers.astype(np.float32)
+            vote = _mask(M, np.argsort(est.epi)[: max(robust.MIN_POINTS, M // 10)])
+        R, t, _ = pose_from_essential(est.E, x0n, x1n, mask=vote)
+    scores = est.inliers.astype(np.float32) if est.scores is None else est.scores
     return PoseResult(
-        R=R, t=t, E=np.asarray(E, np.float64).reshape(3, 3), inliers=inliers, scores=scores,
+        R=R, t=t, E=np.asarray(est.E, np.float64).reshape(3, 3), inliers=est.inliers, scores=scores,
         keypoints0=k0, keypoints1=k1, matches=mi, method=method, threshold=float(threshold),
         timings=timings, ratios=np.asarray(matches.ratios, np.float32),
         mutual=np.asarray(matches.mutual, bool), K0=cam0.K.copy(), K1=cam1.K.copy(),
-        candidates=candidates,
+        candidates=est.candidates,
     )
 
 
@@ -416,12 +310,12 @@ def _focal_votes(res: PoseResult, matches: Matches, method: str, prior: bool) ->
     if prefix and res.candidates is not None:
         return res.candidates  # the network's kept set, the ratio test's survivors
     if not prior:
-        # Under EXIF's K (about 1 % off) the inliers are not biased and are the better set
-        # (strecha, poselib: median pose error 0.78 deg against 0.92 from the survivors).
+        # Under EXIF's K (about 1 % off) the inliers are not biased, and they gave the better
+        # poses of the two sets (docs/intrinsics.md).
         return res.inliers
-    # A classic method on all NN matches: its inliers under the prior K are biased towards
-    # that K (8.8 % median focal error on strecha against 3.5 % from the ratio test's
-    # survivors, docs/intrinsics.md), so the focal comes from the survivors.
+    # A classic method on all NN matches: its inliers under the prior K are biased towards that
+    # K, so the focal length comes from the ratio test's survivors, which gave the smaller focal
+    # errors (docs/intrinsics.md).
     sel = np.asarray(matches.ratios, np.float64).reshape(-1) < LOWE_RATIO
     return sel if sel.sum() >= 2 * MIN_MATCHES else res.inliers
 
@@ -541,7 +435,7 @@ class TwoViewEstimator:
         cam1 = as_camera(K1) if K1 is not None else cam0
         method = self.method if method is None else method
         # The first pair loads the network beside SIFT (given a second CPU): importing torch and
-        # reading the weights (1-3 s) is mostly Python and SIFT releases the GIL, so the two
+        # reading the weights is mostly Python and SIFT releases the GIL, so the two
         # overlap (bench/pair_stages.py "first pair", docs/benchmarks.md). Errors keep their
         # order: the images' and the intrinsics' first, then the weights'.
         loading = None

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from vsmatch.errors import InputError
+from vsmatch.pairs import read_pairs
 
 IMAGE_EXTENSIONS = frozenset(
     {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm", ".pnm", ".jp2"}
@@ -121,8 +122,6 @@ def _folder_pairs(folder: Path, pairing: str) -> tuple[list[tuple[str, str]], di
 def _read_source(src: Path, pairs_file: str | Path | None, root: str | Path | None,
                  pairing: str) -> tuple[list[tuple[str, str]], list | None, Path, dict[str, Any]]:
     """(name pairs, PairInfo list of a pairs file or None, base folder, description)."""
-    from vsmatch.pairs import read_pairs
-
     if src.is_dir():
         if root is not None:
             raise InputError("--root is for a pairs file SOURCE; with a folder the names are "

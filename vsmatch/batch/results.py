@@ -18,6 +18,7 @@ import numpy as np
 
 from vsmatch.batch.pairing import BatchPair
 from vsmatch.camera import Camera
+from vsmatch.files import write_bytes_atomic
 
 # Keys every result .npz has; a file without them is treated as incomplete and redone.
 RESULT_KEYS = (
@@ -57,8 +58,6 @@ class Layout:
 
 
 def write_atomic(path: Path, data: bytes) -> None:
-    from vsmatch.files import write_bytes_atomic  # temp file in the same folder, then rename
-
     write_bytes_atomic(path, data)
 
 

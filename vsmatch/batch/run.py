@@ -46,6 +46,7 @@ from vsmatch.batch.stages import WorkerConfig, init_worker, run_task
 from vsmatch.batch.summary import BatchReport, write_summary
 from vsmatch.errors import (FileSystemError, InputError, Interrupted, VsmatchError, as_known,
                              one_line, out_of_space)
+from vsmatch.parallel import DaskTarget, open_pool
 
 RUN_VERSION = 1
 
@@ -311,8 +312,6 @@ def run_batch(
     ``dask`` (a scheduler address) or ``dask_scheduler_file``: run the two stages as tasks of
     that Dask cluster instead of ``workers`` local processes (docs/distributed.md).
     """
-    from vsmatch.parallel import DaskTarget, open_pool
-
     settings = checked_settings(settings)
     if workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")

@@ -7,6 +7,7 @@ from typing import Any
 
 from vsmatch.errors import InputError
 from vsmatch.features import DEFAULT_MAX_SIZE, SIFT_NUM_FEATURES
+from vsmatch.pipeline import DEFAULT_METHOD, is_vsformer, parse_method
 
 
 @dataclass
@@ -29,7 +30,6 @@ class BatchSettings:
         """The settings that change results (device and worker count do not)."""
         d = asdict(self)
         d.pop("device")
-        from vsmatch.pipeline import is_vsformer
 
         if not is_vsformer(self.method):  # the network settings only matter with the network
             d.update(weights=None, backend=None, onnx=None, precision=None)
@@ -38,8 +38,6 @@ class BatchSettings:
 
 def checked_settings(settings: BatchSettings | None) -> BatchSettings:
     """A validated copy (the caller's object is not changed), method defaulted and normalised."""
-    from vsmatch.pipeline import DEFAULT_METHOD, parse_method
-
     s = replace(settings or BatchSettings())
     s.method = str(s.method or DEFAULT_METHOD).strip().lower()
     parse_method(s.method)

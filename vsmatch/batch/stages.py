@@ -27,6 +27,10 @@ from vsmatch.batch.pairing import BatchPair
 from vsmatch.batch.results import Layout, file_stamp, write_failure, write_result
 from vsmatch.batch.settings import BatchSettings
 from vsmatch.errors import as_known, one_line, out_of_space
+from vsmatch.features import FeatureCache
+from vsmatch.parallel import worker_state
+from vsmatch.pipeline import TwoViewEstimator, is_vsformer
+from vsmatch.threads import fixed_torch_threads
 
 #: torch threads for a pair in every process, whatever --workers is (see fixed_torch_threads).
 PAIR_TORCH_THREADS = 1
@@ -56,9 +60,6 @@ class BatchWorker:
     """Holds one worker's feature cache and estimator (and so its loaded model)."""
 
     def __init__(self, cfg: WorkerConfig) -> None:
-        from vsmatch.features import FeatureCache
-        from vsmatch.pipeline import TwoViewEstimator, is_vsformer
-
         s = cfg.settings
         self.root = Path(cfg.root)
         self.layout = Layout(Path(cfg.out), Path(cfg.cache_dir))
@@ -128,9 +129,6 @@ def init_worker(cfg: WorkerConfig) -> BatchWorker:
 
 def run_task(item: tuple[str, Any]) -> tuple[str, Any]:
     """One task of either stage, on the calling worker's BatchWorker."""
-    from vsmatch.parallel import worker_state
-    from vsmatch.threads import fixed_torch_threads
-
     kind, arg = item
     worker = worker_state()
     assert isinstance(worker, BatchWorker), "batch worker not initialised"

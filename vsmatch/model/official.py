@@ -24,6 +24,7 @@ from torch import Tensor
 
 from vsmatch.errors import WeightsError
 from vsmatch.model.vsformer import VSFormer, VSFormerConfig, build_from_state_dict
+from vsmatch.files import weights_digest
 
 __all__ = [
     "key_map",
@@ -211,9 +212,7 @@ def detect_variant(keys: set[str] | Mapping[str, object]) -> str:
 
 
 def file_sha256(path: str | Path) -> str:
-    """SHA-256 (hex) of a file (``vsmatch.runtime.weights_digest``)."""
-    from vsmatch.runtime import weights_digest
-
+    """SHA-256 (hex) of a file (``vsmatch.files.weights_digest``)."""
     return weights_digest(path)
 
 

@@ -19,7 +19,8 @@ from pathlib import Path
 
 from vsmatch.errors import InputError, VsmatchError, WeightsError
 from vsmatch.runtime.base import MODEL_IMAGE_SHAPE, Pruner, PrunerOutput, checked_input, with_side
-from vsmatch.runtime.precision import PRECISIONS, weights_digest
+from vsmatch.runtime.onnx_backend import WEIGHTLESS_GRAPH, OnnxPruner
+from vsmatch.runtime.precision import PRECISIONS, resolve_precision, weights_digest
 
 __all__ = ["BACKENDS", "DEFAULT_WEIGHTS_FILE", "DEVICES", "MODEL_IMAGE_SHAPE", "Pruner", "PrunerOutput", "checked_input",
            "choose_backend", "get_pruner", "weights_digest", "with_side"]
@@ -51,7 +52,6 @@ def choose_backend(weights: str = "default", device: str = "cpu", onnx: str | No
         return "onnx", "an ONNX graph was given"
     if device != "cpu":
         return "torch", f"device {device}"
-    from vsmatch.runtime.precision import resolve_precision
 
     path = DEFAULT_WEIGHTS_FILE if str(weights) == "default" else Path(weights)
     if path.suffix != ".safetensors":
@@ -60,7 +60,6 @@ def choose_backend(weights: str = "default", device: str = "cpu", onnx: str | No
         return "torch", "bfloat16 runs under PyTorch only"
     if importlib.util.find_spec("onnxruntime") is None:
         return "torch", "onnxruntime is not installed"
-    from vsmatch.runtime.onnx_backend import WEIGHTLESS_GRAPH
 
     if not WEIGHTLESS_GRAPH.is_file():
         return "torch", f"no weightless graph at {WEIGHTLESS_GRAPH}"
@@ -88,8 +87,6 @@ def get_pruner(backend: str = "auto", weights: str = "default", device: str = "c
     if backend == "auto":
         backend, reason = choose_backend(weights, device, onnx, precision)
         if backend == "onnx" and onnx is None and not str(weights).endswith(".onnx"):
-            from vsmatch.runtime.onnx_backend import WEIGHTLESS_GRAPH, OnnxPruner
-
             path = DEFAULT_WEIGHTS_FILE if str(weights) == "default" else Path(weights)
             try:
                 pruner = OnnxPruner(WEIGHTLESS_GRAPH, weights=path)

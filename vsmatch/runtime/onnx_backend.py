@@ -32,8 +32,10 @@ from typing import Any
 import numpy as np
 
 from vsmatch.errors import VsmatchError, WeightsError
+from vsmatch.files import user_cache_dir, weights_digest
 from vsmatch.geometry import epipolar_distance
 from vsmatch.runtime.base import PrunerOutput, checked_input, with_side
+from vsmatch.runtime.precision import cpu_description, cpu_flags
 
 __all__ = ["OnnxPruner", "GRAPH_INPUTS", "REQUIRED_OUTPUTS", "WEIGHTLESS_GRAPH", "fill_weightless",
            "optimised_graph_dir"]
@@ -55,8 +57,6 @@ WEIGHTLESS_GRAPH = Path(__file__).resolve().parent.parent / "weights" / "vsforme
 def optimised_graph_dir() -> Path | None:
     """Where optimised graphs are kept: ``$VSMATCH_CACHE_DIR/onnx`` when that is set (set
     empty: no cache), else ``$XDG_CACHE_HOME/vsmatch/onnx``, else ``~/.cache/vsmatch/onnx``."""
-    from vsmatch.files import user_cache_dir
-
     return user_cache_dir("onnx")
 
 
@@ -66,8 +66,6 @@ def _optimised_graph_path(files: list[Path], ort_version: str) -> Path | None:
     folder = optimised_graph_dir()
     if folder is None:
         return None
-    from vsmatch.runtime.precision import weights_digest
-    from vsmatch.runtime.precision import cpu_description, cpu_flags
 
     digests = "|".join(weights_digest(f) for f in files)
     cpu = cpu_description() + " " + " ".join(sorted(cpu_flags()))
@@ -85,8 +83,6 @@ def fill_weightless(graph: str | os.PathLike, weights: str | os.PathLike) -> byt
     import onnx
     from onnx import numpy_helper
     from safetensors import safe_open
-
-    from vsmatch.runtime.precision import weights_digest
 
     graph, weights = Path(graph), Path(weights)
     try:

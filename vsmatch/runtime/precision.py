@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import hashlib
 import json
 import os
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from vsmatch.errors import InputError, VsmatchError
+from vsmatch.files import weights_digest
 
 __all__ = ["PRECISIONS", "MIN_KEPT_AGREEMENT", "MAX_AUC5_DROP", "CHECKS_FILE", "PrecisionChoice",
            "cpu_flags", "bf16_hardware", "weights_digest", "recorded_check", "resolve_precision",
@@ -104,16 +104,6 @@ def bf16_hardware(flags: frozenset[str] | None = None) -> bool:
     return any(f in flags for f in BF16_FLAGS)
 
 
-def weights_digest(path) -> str:
-    """SHA-256 (hex) of a weights file: what export metadata, conversion metadata and the
-    precision check records identify weights by."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _read_checks(path: Path = CHECKS_FILE) -> dict:
     try:
         return json.loads(path.read_text())
@@ -157,7 +147,7 @@ def resolve_precision(requested: str = "auto", weights_file: str | Path | None =
             raise InputError("--precision bf16 is implemented for the CPU only")
         return PrecisionChoice("fp32", f"auto: float32 on {device}")
     if requested == "bf16":
-        if not bf16_hardware(flags):  # measured 8x slower than fp32 on an AVX2-only EPYC
+        if not bf16_hardware(flags):  # emulated: slower than fp32 (docs/benchmarks.md, Precision)
             return PrecisionChoice("bf16", "requested (emulated: the CPU has neither AMX-BF16 nor "
                                            "AVX512_BF16, so slower than fp32)")
         return PrecisionChoice("bf16", "requested")

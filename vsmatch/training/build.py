@@ -18,9 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
+from vsmatch.camera import Camera, normalize_points
 from vsmatch.training.cache import PairRecord, make_record, write_cache
 from vsmatch.pairs import PairInfo, read_distortion_header, read_pairs
 from vsmatch.errors import InputError, VsmatchError
+from vsmatch.features import FeatureCache, match_nn
+from vsmatch.training.synth import synth_pair
 
 # The longer side SIFT ran at for the shipped weights' training caches (every training image,
 # fox at 1920 px the largest, at full size); inference defaults to features.DEFAULT_MAX_SIZE.
@@ -73,9 +76,6 @@ def build_real(
     ground truth, with zero baseline, or with fewer than ``min_matches`` NN matches are skipped
     (reported in the returned list). Returns (path, pairs written, skipped reasons).
     """
-    from vsmatch.camera import Camera, normalize_points
-    from vsmatch.features import FeatureCache, match_nn
-
     root = Path(root)
     pairs = filter_pairs(read_pairs(pairs_path), include, exclude)
     if not pairs:
@@ -122,8 +122,6 @@ def synth_one(seed: int, index: int, max_tries: int = 20, style: str = "default"
     """Synthetic pair ``index`` of the dataset with ``seed`` (retries inside its own stream);
     styles "hard" and "object" draw from ``vsmatch.training.synth.hard_scene`` / ``object_scene``
     (a stream of their own, not the default style's)."""
-    from vsmatch.training.synth import synth_pair
-
     rng = np.random.default_rng([seed, index] if style == "default" else [seed, index, 1])
     for _ in range(max_tries):
         r = synth_pair(rng, index, style=style)

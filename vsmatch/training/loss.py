@@ -45,7 +45,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from vsmatch.camera import Camera
 from vsmatch.geometry import symmetric_epipolar_distance
+from vsmatch.robust import mean_focal
 
 __all__ = ["MatchLoss", "LossConfig", "stage_labels", "classification_term", "essential_term",
            "label_threshold"]
@@ -81,9 +83,6 @@ def label_threshold(K0, K1, pixels: float) -> float:
     stage's pixel threshold into normalised units); the label is ``d < (pixels / f)**2``.
     Raises IntrinsicsError for an invalid K (e.g. a non-positive focal length).
     """
-    from vsmatch.camera import Camera
-    from vsmatch.robust import mean_focal
-
     return (float(pixels) / mean_focal(Camera(K0), Camera(K1))) ** 2
 
 

@@ -33,6 +33,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from vsmatch.features import load_image, model_image
 from vsmatch.training.cache import essential_from_Rt, virtual_points
 from vsmatch.errors import InputError
 
@@ -139,8 +140,6 @@ class OfficialDump:
         return tuple(Path(p) if Path(p).is_absolute() or root is None else root / p for p in (a, b))
 
     def _model_image(self, path: Path) -> np.ndarray:
-        from vsmatch.features import load_image, model_image
-
         key = str(path)
         if self._img_cache is not None and key in self._img_cache:
             return self._img_cache[key]

@@ -31,6 +31,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from vsmatch.camera import Camera, normalize_points
+from vsmatch.features import detect, match_nn, model_image
 from vsmatch.training.cache import PairRecord, make_record
 
 __all__ = ["Plane", "Scene", "random_scene", "hard_scene", "object_scene", "render", "true_correspondences",
@@ -165,8 +167,8 @@ def _look_at(C: np.ndarray, target: np.ndarray, up: np.ndarray, roll: float) -> 
     its image upright: the camera's y axis is the projection of ``-up`` (world "down")."""
     z = target - C
     z /= np.linalg.norm(z)
-    # x = down x z = z x up. (Until 2026-12-17 this was up x z, which turned every camera made
-    # here 180 degrees about its optical axis: most synthetic pairs were upside down.)
+    # x = down x z = z x up (up x z would turn the camera 180 degrees about its optical axis:
+    # an upside-down image).
     x = np.cross(z, up)
     if np.linalg.norm(x) < 1e-6:
         x = np.cross(np.array([1.0, 0, 0]), z)
@@ -510,9 +512,6 @@ def synth_pair(
     Returns (record, scene, (depth0, depth1)), or None when the pair is unusable (too few
     matches or too few geometric inliers among them, e.g. no overlap).
     """
-    from vsmatch.camera import Camera, normalize_points
-    from vsmatch.features import detect, match_nn, model_image
-
     if style not in STYLES:
         raise ValueError(f"unknown synthetic style {style!r} (expected one of {STYLES})")
     scene = {"hard": hard_scene, "object": object_scene}.get(style, random_scene)(rng)

@@ -39,9 +39,7 @@ import math
 import os
 import random
 import signal
-import subprocess
 import time
-from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,28 +47,30 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch import Tensor
 
-from vsmatch.training.augment import augment_pair, check_augmentations, flip_signs
-from vsmatch.training.cache import ConcatCache, PairCache
-from vsmatch.errors import DegenerateGeometryError, InputError, VsmatchError
-from vsmatch.training.loss import LossConfig, MatchLoss, label_threshold
+from vsmatch.errors import InputError, VsmatchError
+from vsmatch.model import VSFormer, VSFormerConfig, load, with_side_inputs
+from vsmatch.model.loading import read_safetensors
 from vsmatch.model.vsformer import POINT_SCALES
+from vsmatch.runtime.torch_backend import tune_malloc
+from vsmatch.training.augment import augment_pair, check_augmentations, flip_signs
+from vsmatch.training.batches import VIRTUAL_POINTS, DataStream, check_virtual, collate, open_source
+from vsmatch.training.cache import PairCache
+from vsmatch.training.checkpoints import (SNAPSHOT_FORMAT, atomic_torch_save, load_state, parameter_digest,
+                                          rng_state, save_snapshot, save_weights, set_rng_state)
+from vsmatch.training.loss import LossConfig, MatchLoss
+from vsmatch.training.validation import pose_from_kept, solved_pose_error, validate, validation_errors
 
-__all__ = ["TrainConfig", "Trainer", "open_source", "DataStream", "collate", "train", "validate",
+#: The loop, and what it re-exports from its parts (batches, checkpoints, validation).
+__all__ = ["TrainConfig", "Trainer", "VIRTUAL_POINTS", "open_source", "DataStream", "collate", "train", "validate",
            "save_weights", "save_snapshot", "validation_errors", "pose_from_kept", "solved_pose_error",
            "load_state", "parameter_digest", "scheduled_lr"]
 
-VAL_INLIER_TH = 3e-5  # official AUC-path inlier mask on y_hat (config.thr)
 # What picks best.safetensors: the network's own E ("e_hat", the official criterion) or PoseLib
 # on the matches the network keeps ("kept_poselib", what the default method vsformer+poselib
 # does; 1 px, the default threshold).
 VAL_SELECT = ("e_hat", "kept_poselib")
 LR_SCHEDULES = ("constant", "cosine")
-# Where the essential loss's 20 x 20 virtual correspondences lie: the official grid over
-# [-1, 1)^2 in normalised units, or the same grid over the box of the pair's matches
-# (``vsmatch.training.cache.matches_extent``: +-0.09 on dino's narrow lens, +-0.56 x 0.36 on Strecha).
-VIRTUAL_POINTS = ("official", "matches")
 LOG_FIELDS = ["step", "epoch", "wall_s", "ms_step", "lr", "n_points", "total", "cls",
               "cls0", "cls1", "cls2", "cls3", "cls4", "ess", "ess_on", "skipped"]
 
@@ -133,299 +133,6 @@ def scheduled_lr(base: float, step: int, steps: int, schedule: str) -> float:
     raise InputError(f"unknown learning-rate schedule {schedule!r} (choose from {', '.join(LR_SCHEDULES)})")
 
 
-# ----------------------------------------------------------------------------- data
-
-
-def open_source(spec: str, image_root: str | None = None):
-    """A training source from ``path`` (a vsmatch cache or an official VSFormer dump)."""
-    from vsmatch.training.official_dump import OfficialDump, is_official_dump
-
-    p = Path(spec)
-    if not p.is_file():
-        raise InputError(f"training data not found: {p}")
-    if is_official_dump(p):
-        return OfficialDump(p, image_root)
-    return PairCache.open(p)
-
-
-def _parse_spec(spec: str) -> tuple[str, int]:
-    path, _, rep = spec.partition("*")
-    try:
-        k = int(rep) if rep else 1
-    except ValueError:
-        raise InputError(f"bad repeat in data spec {spec!r} (use PATH*K)") from None
-    if k < 1:
-        raise InputError(f"repeat must be >= 1 in {spec!r}")
-    return path, k
-
-
-class DataStream:
-    """The deterministic stream of training pairs (see the module docstring)."""
-
-    def __init__(self, specs: Sequence[str], seed: int, image_root: str | None = None) -> None:
-        sources, reps = [], []
-        for s in specs:
-            path, k = _parse_spec(s)
-            sources.append(open_source(path, image_root))
-            reps.append(k)
-        self.data = ConcatCache(sources)  # type: ignore[arg-type]
-        # Index list with repeats: source i's pairs appear reps[i] times per epoch.
-        idx = []
-        for k, (start, src) in enumerate(zip(self.data.starts[:-1], sources)):
-            idx.extend([np.arange(start, start + len(src))] * reps[k])
-        self.index = np.concatenate(idx).astype(np.int64)
-        self.seed = int(seed)
-        self._perm: tuple[int, np.ndarray] | None = None
-
-    def __len__(self) -> int:
-        return len(self.index)
-
-    def _permutation(self, epoch: int) -> np.ndarray:
-        if self._perm is None or self._perm[0] != epoch:
-            self._perm = (epoch, np.random.default_rng([self.seed, epoch]).permutation(len(self)))
-        return self._perm[1]
-
-    def batch_indices(self, step: int, batch: int, rank: int = 0, world: int = 1) -> list[int]:
-        """Global pair indices of this rank's share of step ``step``."""
-        out = []
-        for j in range(batch):
-            p = (step * world + rank) * batch + j
-            e, k = divmod(p, len(self))
-            out.append(int(self.index[self._permutation(e)[k]]))
-        return out
-
-    def epoch_of(self, step: int, batch: int, world: int = 1) -> float:
-        return step * batch * world / len(self)
-
-
-def collate(items: Sequence[dict], num_points: int | None, rng: np.random.Generator,
-            side_inputs: Sequence[str] = (), label_px: float | None = None,
-            virtual: str = "official") -> dict[str, Tensor]:
-    """Stack pairs into a batch: x (B,1,N,4+k), y (B,N), virt (B,400,4), img0/img1 (B,3,120,160);
-    the k columns after the coordinates are ``side_inputs`` (:func:`vsmatch.side.side_array`).
-    With ``label_px``, also th (B,): each pair's label threshold on y
-    (:func:`vsmatch.training.loss.label_threshold`, from its K0, K1). ``virtual`` (VIRTUAL_POINTS):
-    "official" takes each pair's stored virt; "matches" puts the grid over the box of all its
-    correspondences (before subsampling) and corrects it onto its E.
-
-    N = the batch's minimum N (official collate_fn), capped at ``num_points``; a pair with more
-    points is subsampled without replacement (a batch of one at its own N is left untouched,
-    as in the official loader).
-    """
-    from vsmatch.side import side_array
-
-    n_min = min(len(it["xs"]) for it in items)
-    n = n_min if num_points is None else min(n_min, int(num_points))
-    xs, ys = [], []
-    for it in items:
-        m = len(it["xs"])
-        sel = rng.choice(m, n, replace=False) if m > n else slice(None)
-        x = it["xs"]
-        if side_inputs:
-            x = np.concatenate([x, side_array(side_inputs, it.get("ratios"), it.get("mutual"), m)], 1)
-        xs.append(x[sel])
-        ys.append(it["ys"][sel])
-    batch = {
-        "x": torch.from_numpy(np.stack(xs).astype(np.float32)).unsqueeze(1),
-        "y": torch.from_numpy(np.stack(ys).astype(np.float32)),
-        "virt": torch.from_numpy(np.stack([_virtual(it, virtual) for it in items]).astype(np.float32)),
-        "img0": torch.from_numpy(np.stack([it["img0"] for it in items]).astype(np.float32)),
-        "img1": torch.from_numpy(np.stack([it["img1"] for it in items]).astype(np.float32)),
-    }
-    if label_px is not None:
-        if any("K0" not in it or "K1" not in it for it in items):
-            raise InputError("--label-px needs each pair's intrinsics (K0, K1); "
-                             "this source has none (an official dump without f1s/cx1s)")
-        batch["th"] = torch.tensor([label_threshold(it["K0"], it["K1"], label_px) for it in items],
-                                   dtype=torch.float64)
-    return batch
-
-
-# ----------------------------------------------------------------------------- validation
-
-
-def _check_virtual(virtual: str) -> None:
-    if virtual not in VIRTUAL_POINTS:
-        raise InputError(f"unknown virtual points {virtual!r} (choose from {', '.join(VIRTUAL_POINTS)})")
-
-
-def _virtual(item: dict, virtual: str) -> np.ndarray:
-    _check_virtual(virtual)
-    if virtual == "official":
-        return item["virt"]
-    from vsmatch.training.cache import matches_extent, virtual_points
-
-    return virtual_points(item["E"], matches_extent(item["xs"]))
-
-
-def _even_subset(n: int, k: int) -> list[int]:
-    if k <= 0 or k >= n:
-        return list(range(n))
-    return sorted({int(round(v)) for v in np.linspace(0, n - 1, k)})
-
-
-def pose_from_kept(it: dict, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """PoseLib at 1 px on the kept correspondences of a cache item (the default method's
-    robust stage): pixels are K x of the normalised (undistorted) points."""
-    from vsmatch import robust
-    from vsmatch.camera import Camera, denormalize_points
-    from vsmatch.geometry import pose_from_essential
-
-    x = it["xs"].astype(np.float64)
-    idx = np.sort(kept)
-    cam0, cam1 = Camera(it["K0"]), Camera(it["K1"])
-    p0, p1 = denormalize_points(x[idx, :2], cam0), denormalize_points(x[idx, 2:], cam1)
-    E, inl = robust.estimate_essential(p0, p1, cam0, cam1, "poselib", threshold=1.0)
-    if E is None:
-        raise np.linalg.LinAlgError("no E")
-    R, t, _ = pose_from_essential(E, x[idx, :2], x[idx, 2:], inl)
-    return R, t
-
-
-def solved_pose_error(solve, it: dict) -> float:
-    """Pose error (degrees) of ``solve()``'s (R, t) against the cache item's truth; inf when the
-    solve fails (no E, no cheirality, a singular system), so a failure counts in the AUC."""
-    from vsmatch.geometry import pose_error_deg
-
-    try:
-        R, t = solve()
-    except (DegenerateGeometryError, VsmatchError, np.linalg.LinAlgError):
-        return float("inf")
-    e = pose_error_deg(R, t, it["R"], it["t"])
-    return e if np.isfinite(e) else float("inf")
-
-
-@torch.no_grad()
-def validation_errors(net: torch.nn.Module, caches: Sequence[PairCache], max_pairs: int = 40,
-                      device: str = "cpu") -> dict[str, dict[str, list[float]]]:
-    """Per-pair pose errors (degrees, inf for a failure) on each validation cache:
-    {name: {"e_hat": [...], "kept_poselib": [...]}}, in the pairs' order (see :func:`validate`)."""
-    from vsmatch.geometry import pose_from_essential
-    from vsmatch.runtime.torch_backend import scores_from_output
-
-    was_training = net.training
-    net.eval()
-    side_inputs = net.config.side_inputs
-    res: dict[str, dict[str, list[float]]] = {}
-    try:
-        for cache in caches:
-            errs, kp_errs = [], []
-            for i in _even_subset(len(cache), max_pairs):
-                it = cache[i]
-                b = collate([it], None, np.random.default_rng(0), side_inputs)
-                out = net(b["x"].to(device), b["img0"].to(device), b["img1"].to(device))
-                E = out["e_hat"][0].double().cpu().numpy().reshape(3, 3)
-                yh = out["y_hat"][0].double().cpu().numpy()
-                x = it["xs"].astype(np.float64)
-                mask = yh < VAL_INLIER_TH
-                if mask.sum() < 5:
-                    k = max(5, len(yh) // 10)
-                    mask = np.zeros(len(yh), bool)
-                    mask[np.argsort(yh, kind="stable")[:k]] = True
-                errs.append(solved_pose_error(lambda: pose_from_essential(E, x[:, :2], x[:, 2:], mask)[:2], it))
-                kp_errs.append(solved_pose_error(lambda: pose_from_kept(it, scores_from_output(out, len(x))[1]), it))
-            res[Path(cache.path).stem] = {"e_hat": errs, "kept_poselib": kp_errs}
-    finally:
-        net.train(was_training)
-    return res
-
-
-def validate(net: torch.nn.Module, caches: Sequence[PairCache], max_pairs: int = 40,
-             device: str = "cpu") -> dict[str, dict[str, float]]:
-    """AUC@5/10/20 (fractions) per validation cache, of the network's own E and of PoseLib on
-    the matches the network keeps (``kp_auc5`` ..., the default method's robust stage).
-
-    Each pair at its full N, batch 1, eval mode. Network E: cheirality over the four candidates
-    of e_hat with the points y_hat < 3e-5 voting (the official AUC path); when fewer than 5
-    pass, the 10 % lowest-y_hat points vote instead (an untrained network rarely reaches 3e-5,
-    and a pair with no vote would otherwise only say "failure"). Returns {name: {auc5, auc10,
-    auc20, kp_auc5, kp_auc10, kp_auc20, pairs, median_err}} plus "mean" over the sources.
-    """
-    from vsmatch.evaluate import pose_auc
-
-    res: dict[str, dict[str, float]] = {}
-    for name, e in validation_errors(net, caches, max_pairs, device).items():
-        errs, kp_errs = e["e_hat"], e["kept_poselib"]
-        a5, a10, a20 = pose_auc(errs)
-        k5, k10, k20 = pose_auc(kp_errs)
-        res[name] = {"auc5": a5, "auc10": a10, "auc20": a20,
-                     "kp_auc5": k5, "kp_auc10": k10, "kp_auc20": k20, "pairs": float(len(errs)),
-                     "median_err": float(np.median(errs)) if errs else float("inf")}
-    if res:
-        keys = ("auc5", "auc10", "auc20", "kp_auc5", "kp_auc10", "kp_auc20")
-        res["mean"] = {k: float(np.mean([v[k] for v in res.values()])) for k in keys}
-    return res
-
-
-# ----------------------------------------------------------------------------- checkpoints
-
-
-def _git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, cwd=Path(__file__).parent, timeout=5).stdout.strip()
-    except Exception:  # noqa: BLE001 - metadata only
-        return ""
-
-
-def save_weights(net: torch.nn.Module, path: str | Path, extra: dict[str, Any] | None = None) -> Path:
-    """The network as vsmatch safetensors (same format as ``weights_tools convert``), atomic."""
-    from safetensors.torch import save_file
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    sd = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
-    meta = {
-        "format": "vsmatch.vsformer",
-        "format_version": "1",
-        "variant": net.config.variant,
-        "config": net.config.to_json(),
-        "source": "trained with vsmatch train",
-        "commit": _git_commit(),
-        "num_parameters": str(sum(p.numel() for p in net.parameters())),
-    }
-    for k, v in (extra or {}).items():
-        meta[k] = v if isinstance(v, str) else json.dumps(v)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    save_file(sd, str(tmp), metadata=meta)
-    os.replace(tmp, path)
-    return path
-
-
-def _rng_state() -> dict[str, Any]:
-    np_state = np.random.get_state()
-    return {
-        "torch": torch.get_rng_state(),
-        "numpy": {"key": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
-                  "has_gauss": int(np_state[3]), "cached": float(np_state[4])},
-        "python": [random.getstate()[0], list(random.getstate()[1]), random.getstate()[2]],
-    }
-
-
-def _set_rng_state(s: dict[str, Any]) -> None:
-    torch.set_rng_state(s["torch"])
-    n = s["numpy"]
-    np.random.set_state(("MT19937", n["key"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
-    p = s["python"]
-    random.setstate((p[0], tuple(p[1]), p[2]))
-
-
-def _atomic_torch_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def load_state(path: str | Path) -> dict[str, Any]:
-    """A training state file (plain tensors/dicts; ``torch.load(weights_only=True)``)."""
-    try:
-        return torch.load(Path(path), map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise InputError(f"training state not found: {path}") from None
-    except Exception as exc:  # noqa: BLE001 - a corrupt state is a user-facing error
-        raise InputError(f"cannot read training state {path}: {exc}".splitlines()[0]) from None
-
-
 # ----------------------------------------------------------------------------- the loop
 
 
@@ -465,7 +172,6 @@ def _truncate_csv(path: Path, max_step: int) -> None:
 
 VAL_FIELDS = ["step", "source", "auc5", "auc10", "auc20", "kp_auc5", "kp_auc10", "kp_auc20",
               "pairs", "median_err"]
-SNAPSHOT_FORMAT = "vsmatch.train-snapshot"
 
 
 def _setup_device(cfg: TrainConfig, local: int, distributed: bool) -> str:
@@ -481,8 +187,6 @@ def _setup_device(cfg: TrainConfig, local: int, distributed: bool) -> str:
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     if not device.startswith("cuda"):
-        from vsmatch.runtime.torch_backend import tune_malloc
-
         tune_malloc()  # the step's large temporaries are re-faulted from fresh mmaps otherwise
     if distributed and not dist.is_initialized():
         dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
@@ -493,8 +197,6 @@ def _build_network(cfg: TrainConfig, device: str) -> torch.nn.Module:
     """VSFormer of the run's variant, side inputs and point scale: seeded random init (identical on every
     rank), or ``cfg.init``'s weights (side-input columns they lack start at zero; with
     ``cfg.side_inputs`` None the run takes theirs, so fine-tuning needs no flag to match them)."""
-    from vsmatch.model import VSFormer, VSFormerConfig, load, with_side_inputs
-
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
@@ -514,17 +216,6 @@ def _build_network(cfg: TrainConfig, device: str) -> torch.nn.Module:
     return net.train()
 
 
-def save_snapshot(net: torch.nn.Module, path: str | Path, step: int, best: dict[str, float],
-                  wall_s: float, cfg: TrainConfig) -> Path:
-    """A compact resume point (the weights, step, best score; no optimiser moments, about a
-    third of ``state.pt``): what the repository keeps of a run between sessions.
-    ``--resume-from`` restarts from it with fresh Adam moments and ``cfg.lr_warmup`` steps of
-    linear learning-rate warm-up."""
-    return save_weights(net, path, {"format": SNAPSHOT_FORMAT, "step": str(step),
-                                    "best_auc5": f"{best['auc5']:.6f}", "best_step": str(best["step"]),
-                                    "wall_s": f"{wall_s:.1f}", "train_config": asdict(cfg)})
-
-
 class Trainer:
     """One training run in named steps: ``restore`` → (``train_step`` → ``log`` → ``validate``
     → ``save``)* → ``summary``. Under ``torchrun`` (WORLD_SIZE > 1) every process runs it; the
@@ -537,12 +228,6 @@ class Trainer:
         if cfg.select not in VAL_SELECT:
             raise InputError(f"unknown --select {cfg.select!r} (choose from {', '.join(VAL_SELECT)})")
         self.cfg, self.console = cfg, console
-        # Import what validation needs now: a run lasts hours, and a module first imported
-        # mid-run would come from whatever the source tree holds by then.
-        import vsmatch.evaluate  # noqa: F401
-        import vsmatch.robust  # noqa: F401
-        import vsmatch.runtime.torch_backend  # noqa: F401
-
         self.rank, self.world, local = _dist_info()
         self.distributed = self.world > 1
         self.is_main = self.rank == 0
@@ -561,7 +246,7 @@ class Trainer:
         self.side_inputs = self.net.config.side_inputs
         self.lr = cfg.resolved_lr(self.world)
         scheduled_lr(self.lr, 0, cfg.steps, cfg.lr_schedule)  # an unknown schedule fails here, not mid-run
-        _check_virtual(cfg.virtual_points)  # fails here, not at the first step
+        check_virtual(cfg.virtual_points)  # fails here, not at the first step
         self.augment = check_augmentations(cfg.augment)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=self.lr, weight_decay=0.0)
         self.warmup = cfg.resolved_warmup()
@@ -598,10 +283,8 @@ class Trainer:
             self.wall_before = float(st.get("wall_s", 0.0))
             warm = st.get("lr_warm_from")
             self.lr_warm_from = None if warm is None or int(warm) < 0 else int(warm)
-            _set_rng_state(st["rng"])
+            set_rng_state(st["rng"])
         elif resume_from:
-            from vsmatch.model.loading import read_safetensors
-
             tensors, meta = read_safetensors(Path(resume_from))
             if meta.get("format") != SNAPSHOT_FORMAT:
                 raise InputError(f"--resume-from {resume_from}: not a training snapshot (vsmatch train writes OUT/snapshot.safetensors)")
@@ -627,7 +310,7 @@ class Trainer:
         """state.pt (exact resume), last.safetensors and snapshot.safetensors (rank 0)."""
         if not self.is_main:
             return
-        _atomic_torch_save({
+        atomic_torch_save({
             "step": self.step,
             "model": self.net.state_dict(),
             "optimizer": self.opt.state_dict(),
@@ -635,7 +318,7 @@ class Trainer:
             "best_step": int(self.best["step"]),
             "wall_s": self.wall_s(),
             "lr_warm_from": -1 if self.lr_warm_from is None else self.lr_warm_from,
-            "rng": _rng_state(),
+            "rng": rng_state(),
             "config": json.dumps(asdict(self.cfg)),
         }, self.state_path)
         save_weights(self.net, self.out / "last.safetensors", {"step": str(self.step), "train_config": asdict(self.cfg)})
@@ -817,13 +500,3 @@ def train(cfg: TrainConfig, resume: bool = False, console: Any = None,
     return trainer.run()
 
 
-def parameter_digest(net: torch.nn.Module) -> str:
-    """sha256 over every parameter's bytes in name order (BatchNorm running statistics are
-    excluded: under DDP each rank updates them from its own batch, as in the official script)."""
-    import hashlib
-
-    h = hashlib.sha256()
-    for name, p in sorted(net.named_parameters()):
-        h.update(name.encode())
-        h.update(p.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()

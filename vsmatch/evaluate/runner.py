@@ -1,17 +1,5 @@
-"""Pose-estimation metrics and the evaluation runner behind ``vsmatch eval``.
-
-Metrics (reference §6, without the official code's mistakes):
-
-- pose error of a pair = max(rotation angle error, translation-direction angle error), the
-  translation error sign-agnostic (min(e, 180 - e)); a pair whose estimation fails has error
-  +inf and stays in every denominator (never dropped).
-- AUC@t: SuperGlue's ``pose_auc``: errors sorted, recall curve starting at (0, 0), trapezoid
-  area up to t, divided by t.
-- mAP@t: OANet's ``dump_res``: accuracy acc@s = fraction of pairs with error < s for
-  s = 5, 10, 15, 20 (the 5-degree histogram, cumulated), and mAPt = mean of acc@5 … acc@t.
-- inlier precision / recall / F per pair, against the ground-truth symmetric epipolar distance
-  (squared, normalised coordinates, < 1e-4), averaged over pairs. Unlike the official code a pair
-  with no predicted inlier has precision 0 (not NaN, which made the official mean NaN).
+"""The evaluation runner behind ``vsmatch eval``: every method on the same matches of each
+pair, one process or many, records per pair (metrics: :mod:`vsmatch.evaluate.metrics`).
 
 The official evaluation inverted the cheirality mask (it let all but the best 10 % vote) and its
 "with RANSAC" path raised TypeError (reference §6.2-6.3). Here every method is run by
@@ -19,7 +7,6 @@ The official evaluation inverted the cheirality mask (it let all but the best 10
 """
 from __future__ import annotations
 
-import json
 import math
 import re
 import time
@@ -30,145 +17,19 @@ from typing import Any
 
 import numpy as np
 
-from vsmatch.pairs import PairInfo, read_distortion_header, read_pairs
+from vsmatch.camera import Camera, normalize_points
+from vsmatch.camera.exif import guess_camera
 from vsmatch.errors import InputError, as_known, one_line
-from vsmatch.features import DEFAULT_MAX_SIZE, check_max_size
+from vsmatch.evaluate.metrics import GT_EPI_THRESHOLD, precision_recall_f1, summarize_method
+from vsmatch.evaluate.report import REPORT_VERSION
+from vsmatch.features import DEFAULT_MAX_SIZE, FeatureCache, check_max_size, match_nn
+from vsmatch.geometry import epipolar_distance, essential_from_pose, rotation_error_deg, translation_error_deg
+from vsmatch.pairs import PairInfo, read_distortion_header, read_pairs
+from vsmatch.parallel import WorkerPool
+from vsmatch.pipeline import (METHODS, default_pruner, estimate_from_matches, estimate_with_guesses,
+                              is_vsformer)
+from vsmatch.threads import fixed_torch_threads
 
-AUC_THRESHOLDS: tuple[int, ...] = (5, 10, 20)
-MAP_THRESHOLDS: tuple[int, ...] = (5, 10, 15, 20)
-# Ground-truth inlier threshold on the squared symmetric epipolar distance (normalised coords),
-# the threshold the official training labels and precision/recall use (reference §6.1).
-GT_EPI_THRESHOLD = 1e-4
-
-
-def _as_errors(errors: Iterable[float | None]) -> np.ndarray:
-    """Errors as float64 with failures (None, NaN) mapped to +inf: a failure is never dropped."""
-    arr = np.array([np.inf if e is None else float(e) for e in errors], dtype=np.float64)
-    arr[np.isnan(arr)] = np.inf
-    if np.any(arr < 0):
-        raise ValueError("pose errors must be non-negative angles in degrees")
-    return arr
-
-
-def pose_errors(err_R: Iterable[float | None], err_t: Iterable[float | None]) -> np.ndarray:
-    """Per-pair pose error = max(err_R, err_t), failures +inf."""
-    r, t = _as_errors(err_R), _as_errors(err_t)
-    if r.shape != t.shape:
-        raise ValueError("err_R and err_t must have the same length")
-    return np.maximum(r, t)
-
-
-def pose_auc(errors: Iterable[float | None], thresholds: Sequence[float] = AUC_THRESHOLDS) -> list[float]:
-    """SuperGlue's pose AUC: area under recall(error) from 0 to t, divided by t; fractions.
-
-    The recall curve jumps by 1/N at each sorted error and starts at (0, 0); the area is taken
-    with the trapezoid rule up to t, where the curve is held at its last value below t.
-    """
-    errs = np.sort(_as_errors(errors))
-    n = len(errs)
-    if n == 0:
-        return [0.0 for _ in thresholds]
-    recall = np.arange(1, n + 1, dtype=np.float64) / n
-    errs = np.r_[0.0, errs]
-    recall = np.r_[0.0, recall]
-    aucs = []
-    for t in thresholds:
-        last = int(np.searchsorted(errs, t))  # first index with errs >= t
-        r = np.r_[recall[:last], recall[last - 1]]
-        e = np.r_[errs[:last], t]
-        aucs.append(float(np.trapezoid(r, x=e) / t))
-    return aucs
-
-
-def paired_auc_difference(
-    a: dict[str, Sequence[float | None]],
-    b: dict[str, Sequence[float | None]] | Sequence[dict[str, Sequence[float | None]]],
-    threshold: float = 5.0,
-    resamples: int = 2000,
-    seed: int = 0,
-) -> dict[str, float]:
-    """How sure is "B beats A"? The mean over sources of AUC@threshold(B) - AUC@threshold(A)
-    and its 95 % paired bootstrap interval.
-
-    a, b: {source: per-pair errors}, the same pairs in the same order for both (failures None
-    or inf). b may also be a list of such dicts, several runs of B (training seeds): then B's
-    AUC is the mean over the runs, so the interval covers both the pairs and those runs' spread
-    of weights (not the spread of seeds never run). Each resample draws every source's pairs
-    with replacement, the same draw for A and every B, so what they have in common (a pair that
-    is hard for all) cancels. Returns {"diff", "lo", "hi", "wins", "losses", "runs"} (fractions;
-    wins / losses: pairs where B's error is lower / higher than A's, counted over every run).
-    """
-    runs = [b] if isinstance(b, dict) else list(b)
-    if not runs:
-        raise ValueError("no run of B")
-    for r in runs:
-        if a.keys() != r.keys():
-            raise ValueError(f"different sources: {sorted(a)} vs {sorted(r)}")
-    ea = {k: _as_errors(v) for k, v in a.items()}
-    ebs = [{k: _as_errors(v) for k, v in r.items()} for r in runs]
-    for k, e in ea.items():
-        for eb in ebs:
-            if len(e) != len(eb[k]) or not len(e):
-                raise ValueError(f"source {k}: {len(e)} vs {len(eb[k])} pairs (need the same, > 0)")
-
-    def auc(e: np.ndarray) -> float:
-        return pose_auc(e, (threshold,))[0]
-
-    def diff(idx: dict[str, np.ndarray]) -> float:
-        return float(np.mean([np.mean([auc(eb[k][i]) for eb in ebs]) - auc(ea[k][i]) for k, i in idx.items()]))
-
-    rng = np.random.default_rng(seed)
-    boots = [diff({k: rng.integers(0, len(v), len(v)) for k, v in ea.items()}) for _ in range(resamples)]
-    lo, hi = np.quantile(boots, [0.025, 0.975])
-    both = [(x, y) for eb in ebs for k in ea for x, y in zip(ea[k], eb[k])]
-    return {"diff": diff({k: np.arange(len(v)) for k, v in ea.items()}), "lo": float(lo), "hi": float(hi),
-            "wins": int(sum(y < x for x, y in both)), "losses": int(sum(y > x for x, y in both)),
-            "runs": len(ebs)}
-
-
-def accuracy_at(errors: Iterable[float | None], threshold: float) -> float:
-    """Fraction of all pairs whose error is below ``threshold`` (failures count as misses)."""
-    errs = _as_errors(errors)
-    return float(np.mean(errs < threshold)) if len(errs) else 0.0
-
-
-def pose_map(errors: Iterable[float | None], thresholds: Sequence[float] = MAP_THRESHOLDS) -> list[float]:
-    """OANet's mAP: entry i is mean(acc@thresholds[0..i]); for (5,10,15,20): mAP5 … mAP20.
-
-    OANet histograms the errors into 5-degree bins and cumulates; with bin edges at the
-    thresholds that is exactly the fraction of pairs with error < threshold.
-    """
-    errs = _as_errors(errors)
-    accs = [accuracy_at(errs, t) for t in thresholds]
-    return [float(np.mean(accs[: i + 1])) for i in range(len(accs))]
-
-
-def precision_recall_f1(predicted: np.ndarray, gt: np.ndarray) -> tuple[float, float, float]:
-    """Inlier precision, recall and F of one pair (boolean masks over the same matches).
-
-    P = TP / #predicted (0 when nothing is predicted: no NaN), R = TP / #GT (0 when the pair has
-    no GT inlier, as the official 1e-15 epsilon gives), F = 2PR / (P + R) (0 when both are 0).
-    """
-    predicted = np.asarray(predicted, dtype=bool)
-    gt = np.asarray(gt, dtype=bool)
-    if predicted.shape != gt.shape:
-        raise ValueError(f"mask shapes differ: {predicted.shape} vs {gt.shape}")
-    tp = int(np.count_nonzero(predicted & gt))
-    n_pred, n_gt = int(np.count_nonzero(predicted)), int(np.count_nonzero(gt))
-    p = tp / n_pred if n_pred else 0.0
-    r = tp / n_gt if n_gt else 0.0
-    f = 2 * p * r / (p + r) if (p + r) > 0 else 0.0
-    return p, r, f
-
-
-def median_or_inf(values: Iterable[float | None]) -> float:
-    """Median with failures as +inf (so more than half failures gives +inf, honestly)."""
-    arr = _as_errors(values)
-    return float(np.median(arr)) if len(arr) else math.inf
-
-
-# ============================================================================ the runner
-#
 # One pass per pair: features of both images (FeatureCache: each image once per process),
 # 1-NN matches once, the GT inlier mask once, then every method on the same matches through
 # pipeline.estimate_from_matches. Records are plain dicts so they go straight to JSON and
@@ -178,7 +39,6 @@ def median_or_inf(values: Iterable[float | None]) -> float:
 # The classic methods on NN matches (RANSAC / MAGSAC / PoseLib), Lowe's ratio 0.8 then MAGSAC,
 # and the default method (pipeline.DEFAULT_METHOD), so a bare `vsmatch eval` shows what users run.
 DEFAULT_METHODS: tuple[str, ...] = ("ransac", "magsac", "poselib", "ratio+magsac", "vsformer+poselib")
-REPORT_VERSION = 1
 
 
 def parse_methods(text: str) -> list[str]:
@@ -186,7 +46,6 @@ def parse_methods(text: str) -> list[str]:
     names = [m.strip() for m in text.split(",") if m.strip()]
     if not names:
         raise InputError("no method given")
-    from vsmatch.pipeline import METHODS  # the names estimate_from_matches accepts
 
     names = [m.lower() for m in names]
     unknown = [m for m in names if m not in METHODS]
@@ -196,8 +55,6 @@ def parse_methods(text: str) -> list[str]:
 
 
 def needs_network(methods: Iterable[str]) -> bool:
-    from vsmatch.pipeline import is_vsformer
-
     return any(is_vsformer(m) for m in methods)
 
 
@@ -250,36 +107,22 @@ class EvalSettings:
     precision: str = "auto"  # the network's arithmetic (vsmatch.runtime.precision)
 
 
-def _none_if_inf(x: float | None) -> float | None:
-    """JSON has no infinity: failures are written as null (and read back as inf)."""
-    if x is None or not math.isfinite(x):
-        return None
-    return float(x)
-
-
 class PairEvaluator:
     """Runs every method on one pair; holds the feature cache and the pruner (one per process)."""
 
     def __init__(self, root: str | Path, settings: EvalSettings, pruner: Any = None) -> None:
-        from vsmatch.features import FeatureCache
-
         self.root = Path(root)
         self.settings = settings
         self.cache = FeatureCache(settings.cache_dir, max_size=settings.max_size)
         self.dist = None if settings.dist is None else np.asarray(settings.dist, dtype=np.float64)
         self.pruner = pruner  # a ready Pruner (any backend); else built from the settings
         if self.pruner is None and needs_network(settings.methods):
-            from vsmatch.pipeline import default_pruner
-
             # Loaded once per process (default_pruner memoises per configuration).
             self.pruner = default_pruner(backend=settings.backend, weights=settings.weights,
                                          device=settings.device, onnx=settings.onnx,
                                          precision=settings.precision)
 
     def __call__(self, pair: PairInfo) -> dict[str, Any]:
-        from vsmatch.camera import Camera
-        from vsmatch.features import match_nn
-
         # (run_eval has checked that every pair has GT and rot0 = rot1 = 0)
         t0 = time.perf_counter()
         f0 = self.cache.get(self.root / pair.name0)
@@ -290,8 +133,6 @@ class PairEvaluator:
         cam1 = Camera(pair.K1, self.dist, int(f1.image_size[0]), int(f1.image_size[1]))
         self._guesses = None
         if self.settings.intrinsics != "gt":
-            from vsmatch.camera.exif import guess_camera
-
             use_exif = self.settings.intrinsics == "exif"
             self._guesses = (guess_camera(self.root / pair.name0, f0.image_size, use_exif),
                              guess_camera(self.root / pair.name1, f1.image_size, use_exif))
@@ -313,9 +154,6 @@ class PairEvaluator:
         return record
 
     def _run_method(self, method, kpts0, kpts1, matches, cam0, cam1, img0, img1, pair, gt_mask) -> dict[str, Any]:
-        from vsmatch.geometry import rotation_error_deg, translation_error_deg
-        from vsmatch.pipeline import estimate_from_matches, estimate_with_guesses
-
         out: dict[str, Any] = {"err_R": None, "err_t": None, "num_inliers": 0, "time": None,
                                "precision": 0.0, "recall": 0.0, "f1": 0.0, "failure": None}
         t0 = time.perf_counter()
@@ -375,9 +213,6 @@ def gt_inlier_mask(
     Points are normalised (and undistorted when the cameras have distortion) by camera.py, the
     same function the estimators see, so the label and the prediction use one geometry.
     """
-    from vsmatch.camera import normalize_points
-    from vsmatch.geometry import epipolar_distance, essential_from_pose
-
     matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
     if len(matches) == 0:
         return np.zeros(0, dtype=bool)
@@ -414,51 +249,6 @@ def evaluate_pair(evaluator: PairEvaluator, pair: PairInfo) -> dict[str, Any]:
         if known is None:
             raise
         return _failed_record(pair, evaluator.settings.methods, one_line(known))
-
-
-# ---------------------------------------------------------------------------- summaries
-
-
-def summarize_method(records: Sequence[dict[str, Any]], method: str) -> dict[str, Any]:
-    """The table row of one method from the per-pair records (also used after loading a JSON)."""
-    rows = [r["methods"][method] for r in records]
-    err_R = [row["err_R"] for row in rows]
-    err_t = [row["err_t"] for row in rows]
-    errs = pose_errors(err_R, err_t)
-    aucs = pose_auc(errs, AUC_THRESHOLDS)
-    maps = pose_map(errs, MAP_THRESHOLDS)
-    times = [row["time"] for row in rows if row["time"] is not None]
-    n = len(rows)
-    focal = {}
-    if any("focal0" in row for row in rows):
-        # Both images of every pair; a pair that failed before a focal was chosen counts as +inf.
-        ferr = [row.get(f"focal_err{i}_pct") for row in rows for i in (0, 1)]
-        focal = {
-            "median_focal_err_pct": median_or_inf(ferr),
-            "focal_within_3pct": float(np.mean(_as_errors(ferr) < 3.0)) if ferr else 0.0,
-            "focal_fallbacks": sum(1 for row in rows
-                                   if "prior" in (row.get("K0_source"), row.get("K1_source"))),
-        }
-    return {
-        **focal,
-        "auc5": aucs[0],
-        "auc10": aucs[1],
-        "auc20": aucs[2],
-        "map5": maps[0],
-        "map10": maps[1],
-        "map15": maps[2],
-        "map20": maps[3],
-        "median_err_R": median_or_inf(err_R),
-        "median_err_t": median_or_inf(err_t),
-        "median_err_pose": float(np.median(errs)) if n else math.inf,
-        "failures": int(np.count_nonzero(~np.isfinite(errs))),
-        "precision": float(np.mean([row["precision"] for row in rows])) if n else 0.0,
-        "recall": float(np.mean([row["recall"] for row in rows])) if n else 0.0,
-        "f1": float(np.mean([row["f1"] for row in rows])) if n else 0.0,
-        "mean_inliers": float(np.mean([row["num_inliers"] for row in rows])) if n else 0.0,
-        "time_per_pair": float(np.median(times)) if times else None,
-        "num_pairs": n,
-    }
 
 
 def _validate_pairs(pairs: Sequence[PairInfo]) -> None:
@@ -530,8 +320,6 @@ def run_eval(
     with bar:
         task = bar.add_task("eval", total=len(pairs))
         if workers == 1:
-            from vsmatch.threads import fixed_torch_threads
-
             if needs_network(settings.methods):
                 import torch  # noqa: F401 - imported now, so its threads are set below
             with fixed_torch_threads(settings.threads):
@@ -542,8 +330,6 @@ def run_eval(
         else:
             # The shared worker machinery (spawned processes, threads split, an initializer
             # that fails -- e.g. missing weights -- raised here instead of respawning forever).
-            from vsmatch.parallel import WorkerPool
-
             # Chunks of consecutive pairs share images; small enough to keep the bar moving.
             chunk = max(1, min(8, len(pairs) // (workers * 4)))
             with WorkerPool(workers, _worker_init, (str(root), settings)) as pool:
@@ -551,9 +337,6 @@ def run_eval(
                     records[idx] = rec
                     bar.advance(task)
     return [r for r in records if r is not None]
-
-
-# ---------------------------------------------------------------------------- report
 
 
 def build_report(
@@ -581,90 +364,6 @@ def build_report(
         "methods": {m: summarize_method(records, m) for m in settings.methods},
         "pairs": list(records),
     }
-
-
-def _jsonable(obj: Any) -> Any:
-    """Floats that are inf/NaN become null (strict JSON); numpy scalars become Python ones."""
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        return _none_if_inf(float(obj))
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    return obj
-
-
-def write_report(report: dict[str, Any], path: str | Path) -> None:
-    """Write strict JSON atomically (the project's temp-file-and-rename writer)."""
-    from vsmatch.files import write_bytes_atomic
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(_jsonable(report), indent=1, allow_nan=False)
-    write_bytes_atomic(path, (text + "\n").encode("utf-8"))
-
-
-_INF_IF_NULL = ("median_err_R", "median_err_t", "median_err_pose")
-# (median_focal_err_pct is only present with --intrinsics exif/estimated)
-
-
-def load_report(path: str | Path) -> dict[str, Any]:
-    """Read a report back; null summary medians become inf (per-pair errors stay None = failure)."""
-    path = Path(path)
-    try:
-        report = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"report not found: {path}") from None
-    except (OSError, ValueError) as exc:
-        raise InputError(f"cannot read report {path}: {exc}") from None
-    if not isinstance(report, dict) or report.get("version") != REPORT_VERSION:
-        raise InputError(f"{path}: not a vsmatch eval report (version {REPORT_VERSION})")
-    for summary in report.get("methods", {}).values():
-        for key in _INF_IF_NULL:
-            if summary.get(key) is None:
-                summary[key] = math.inf
-        if "median_focal_err_pct" in summary and summary["median_focal_err_pct"] is None:
-            summary["median_focal_err_pct"] = math.inf
-    return report
-
-
-def render_table(report: dict[str, Any], title: str | None = None):
-    """The rich table: AUC and mAP in percent, errors in degrees, P/R/F in percent, time in s."""
-    from rich import box
-    from rich.table import Table
-
-    n = report["num_pairs"]
-    table = Table(title=title or f"{n} pairs", title_justify="left", box=box.SIMPLE_HEAD)
-    # Short headers so the table fits 120 columns; the README explains each one.
-    cols = ["method", "AUC@5", "AUC@10", "AUC@20", "mAP5", "mAP10", "mAP20",
-            "med eR°", "med et°", "fail", "P", "R", "F", "s/pair"]
-    with_focal = any("median_focal_err_pct" in s for s in report["methods"].values())
-    if with_focal:
-        cols += ["med f err%", "f prior"]
-    for c in cols:
-        table.add_column(c, justify="left" if c == "method" else "right")
-
-    def pct(x: float) -> str:
-        return f"{100 * x:.1f}"
-
-    def deg(x: float | None) -> str:
-        return "inf" if x is None or not math.isfinite(x) else f"{x:.2f}"
-
-    for name, s in report["methods"].items():
-        table.add_row(
-            name, pct(s["auc5"]), pct(s["auc10"]), pct(s["auc20"]),
-            pct(s["map5"]), pct(s["map10"]), pct(s["map20"]),
-            deg(s["median_err_R"]), deg(s["median_err_t"]), f"{s['failures']}/{s['num_pairs']}",
-            pct(s["precision"]), pct(s["recall"]), pct(s["f1"]),
-            "-" if s["time_per_pair"] is None else f"{s['time_per_pair']:.3f}",
-            *((deg(s.get("median_focal_err_pct")), str(s.get("focal_fallbacks", 0)))
-              if with_focal else ()),
-        )
-    return table
 
 
 def resolve_distortion(pairs_file: str | Path, root: str | Path, cameras: str | Path | None) -> list[float] | None:

@@ -1,0 +1,54 @@
+"""ONNX export of the VSFormer pruner: one self-contained graph, checked against PyTorch.
+
+The graph (``vsmatch export-onnx``, :func:`export_onnx`) computes exactly what
+:class:`vsmatch.runtime.torch_backend.TorchPruner` computes, for one pair:
+
+    inputs   x (1, N, 4+k) float32 normalised correspondences [x1, y1, x2, y2], N dynamic (>= 16),
+                                   then the k side columns of weights with ``side_inputs``
+                                   (``vsmatch.side``; k = 0 for official weights; the graph's
+                                   metadata ``side_inputs`` names them)
+             image0, image1 (1, 3, 120, 160) float32, RGB 0-255 (``features.model_image``)
+    outputs  scores (N) float32    per input: sigmoid(w2_mask) for the N2 kept by both prunings,
+                                   sigmoid(w1_it2) for those dropped by the second pruning,
+                                   sigmoid(w1_it1) for those dropped by the first
+             E (3, 3) float32      e_hat (unit norm, sign arbitrary, no rank-2 projection)
+             epi (N) float32       squared symmetric epipolar distance of every input under E
+             kept (N2) int64       the N2 final correspondences, by decreasing score
+             idx_prune1 (N1), idx_prune2 (N2), knn_it1 (N, 9), knn_it2 (N1, 6) int64
+                                   the network's discrete decisions, so a check can replay
+                                   them in PyTorch (``VSFormer(..., inject=...)``)
+    with N1 = N // 2 and N2 = N1 // 2 computed from the real N at run time.
+
+Modules: ``graph`` (the traced module and the graph passes), ``check`` (the self-check),
+``exporter`` (``export_onnx``).
+
+What the export changes (reference §8), all without changing the arithmetic:
+
+* the eigen-solve runs in the graph: ``VSFormer.eigen_solver = "jacobi"`` (float64 cyclic
+  Jacobi, ``geometry.smallest_eigenvector_jacobi``); ``torch.linalg.eigh`` has no ONNX operator;
+* the length-similarity attention of the ContextFormers takes the unchunked path (the chunk
+  loop is a Python loop over a size that depends on N) and the visual cross-attention the
+  explicit softmax path (the exporter's SDPA translation takes 4-D inputs only);
+* after export, point-axis means and sums (every InstanceNorm: 160 reductions) are rewritten
+  as MatMul with a ones row: ONNX Runtime's ReduceMean over a leading axis was ~10x slower
+  than a GEMV (:func:`reductions_as_matmul`).
+
+The export checks itself before the file appears (written to a temporary file, then renamed):
+onnxruntime runs the graph on a synthetic pair at each size of ``check_sizes``; PyTorch runs the
+real inference path (``eigh``) once with its own decisions and once with the graph's discrete
+decisions injected.  Gates: the pruning sizes follow N; every graph decision is one PyTorch
+would make up to float32 score margins (:func:`decision_violation`); with the decisions
+replayed, scores and E (up to sign) agree within ``tolerance``.  The own-decision differences
+are reported too (they are what a user sees; near-ties of random weights can flip a decision).
+"""
+from vsmatch.export.check import (CHECK_SIZES, TOLERANCE, ExportCheck, compare, decision_violation, float32_margins,
+                                  sample_input, torch_outputs)
+from vsmatch.export.exporter import ExportReport, export_onnx
+from vsmatch.export.graph import (DEFAULT_OPSET, FORMAT, FORMAT_VERSION, INPUT_NAMES, OUTPUT_NAMES, PrunerGraph,
+                                  export_ready, reductions_as_matmul, tidy)
+
+__all__ = [
+    "CHECK_SIZES", "DEFAULT_OPSET", "FORMAT", "FORMAT_VERSION", "INPUT_NAMES", "OUTPUT_NAMES", "TOLERANCE",
+    "ExportCheck", "ExportReport", "PrunerGraph", "compare", "decision_violation", "export_onnx", "export_ready",
+    "float32_margins", "reductions_as_matmul", "sample_input", "tidy", "torch_outputs",
+]
