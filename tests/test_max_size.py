@@ -70,17 +70,18 @@ def test_cli_pair_on_a_full_size_photo(shared_data, tmp_path):
 
 
 def test_cli_default_is_the_library_default():
-    from vsmatch.cli import pair
+    from vsmatch.cli import main
 
-    opt = next(o for o in pair.params if o.name == "max_size")
+    opt = next(o for o in main.commands["pair"].params if o.name == "max_size")
     assert opt.default == DEFAULT_MAX_SIZE
 
 
 def test_training_caches_keep_their_own_default():
     """dataset build / build-shared default to the size the shipped weights' caches used."""
-    from vsmatch.cli import dataset_build, dataset_build_shared
+    from vsmatch.cli import main
     from vsmatch.training.build import TRAINING_MAX_SIZE
 
-    for cmd in (dataset_build, dataset_build_shared):
+    dataset = main.commands["dataset"]
+    for cmd in (dataset.commands["build"], dataset.commands["build-shared"]):
         opt = next(o for o in cmd.params if o.name == "max_size")
         assert opt.default == TRAINING_MAX_SIZE
