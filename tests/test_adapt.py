@@ -292,6 +292,22 @@ def test_holdout_is_seeded_and_a_fraction_of_images():
         pairs.holdout_images(names, 1.0)
 
 
+def test_holdout_grows_through_usable_pairs():
+    """A chain of photos (each pairs with its next two): the held-out photos are a run of
+    neighbours, so they pair among themselves, and the draw is seeded."""
+    names = [f"{i:02d}.jpg" for i in range(20)]
+    usable = [pairs.Candidate(names[i], names[j], 100, 10, 5)
+              for i in range(20) for j in (i + 1, i + 2) if j < 20]
+    for seed in range(4):
+        held = pairs.holdout_images(names, 0.25, seed, usable)
+        idx = [names.index(n) for n in held]
+        assert len(held) == 5 and max(idx) - min(idx) <= 6, held
+        assert held == pairs.holdout_images(names, 0.25, seed, usable)
+        val = [c for c in pairs.select(usable, held) if c.split == "val"]
+        assert len(val) >= 4
+    assert len({tuple(pairs.holdout_images(names, 0.25, s, usable)) for s in range(6)}) > 1
+
+
 def test_relative_pose_and_pairs_line_round_trip():
     from vsmatch.pairs import parse_pair_line
 

@@ -6,9 +6,10 @@
   the rules ``../shared/data`` picked its real pairs by (optical axes within 30-40 degrees, a
   minimum baseline), with the baseline measured against the depth of the scene instead of in
   metres: a reconstruction from photos alone has no scale.
-* **held out**: a seeded random ``fraction`` of the registered *images* (not pairs) is kept for
-  validation. Validation pairs have both images held out, training pairs neither; pairs across
-  the two sides are dropped, so no validation photo is ever seen in training.
+* **held out**: a seeded ``fraction`` of the registered *images* (not pairs) is kept for
+  validation, grown from one random photo through its usable pairs (:func:`holdout_images`).
+  Validation pairs have both images held out, training pairs neither; pairs across the two
+  sides are dropped, so no validation photo is ever seen in training.
 * **pseudo ground truth**: each pair's K0, K1 and ``T_0to1`` come from the model's cameras and
   poses (OpenCV pixels: COLMAP's principal point minus 0.5, ``vsmatch.colmap.read_model``),
   written as SuperGlue pairs files, then labelled exactly as ``vsmatch dataset build`` labels
@@ -121,9 +122,17 @@ def candidates(tracks: Iterable[tuple[np.ndarray, Sequence[str]]], poses: dict[s
     return out
 
 
-def holdout_images(names: Sequence[str], fraction: float, seed: int = SEED) -> list[str]:
-    """A seeded random ``fraction`` of ``names`` (at least MIN_HELD_OUT), in ``names``' order.
-    Depends only on the names (sorted first), the fraction and the seed."""
+def holdout_images(names: Sequence[str], fraction: float, seed: int = SEED,
+                   usable: Iterable[Candidate] = ()) -> list[str]:
+    """A seeded ``fraction`` of ``names`` (at least MIN_HELD_OUT) to hold out, in ``names``'
+    order; depends only on the names (not their order), the fraction, the seed and ``usable``.
+
+    ``usable``: the pairs that pass the rules. Then the held-out set grows from one random
+    photo by adding, each time, the photo with the most usable pairs into the set (ties: the
+    most common points, then the name): the held-out photos see the same part of the place,
+    so they make validation pairs among themselves and few pairs are lost across the two
+    sides, and they test the network on a part it was not fine-tuned on. Without ``usable``,
+    a uniform random draw."""
     if not 0.0 < fraction < 1.0:
         raise InputError(f"--holdout must be a fraction between 0 and 1, got {fraction}")
     ordered = sorted(names)
@@ -132,8 +141,20 @@ def holdout_images(names: Sequence[str], fraction: float, seed: int = SEED) -> l
         raise EstimationError(
             f"only {len(ordered)} images registered: holding out {k} for validation leaves "
             f"fewer than 2 to train on (give more photos, or a smaller --holdout)")
-    pick = set(np.random.default_rng(seed).choice(len(ordered), k, replace=False).tolist())
-    held = {ordered[i] for i in pick}
+    rng = np.random.default_rng(seed)
+    links: dict[str, dict[str, int]] = defaultdict(dict)
+    for c in usable:
+        links[c.name0][c.name1] = links[c.name1][c.name0] = c.covisible
+    if not links:
+        held = {ordered[i] for i in rng.choice(len(ordered), k, replace=False).tolist()}
+    else:
+        held = {ordered[int(rng.integers(len(ordered)))]}
+        def score(n: str) -> tuple[int, int]:
+            mine = [v for h, v in links[n].items() if h in held]
+            return len(mine), sum(mine)
+
+        while len(held) < k:  # max() keeps the first of equals: ties go by name
+            held.add(max((n for n in ordered if n not in held), key=score))
     return [n for n in names if n in held]
 
 
@@ -253,9 +274,11 @@ def make_pairs(model_dir: str | Path, photos: str | Path, out: str | Path, *,
     for n in names:
         if any(ch.isspace() for ch in n):
             raise InputError(f"photo name {n!r} has white space, which a pairs file cannot hold: rename it")
-    held = holdout_images(names, holdout, seed)
     poses = {n: (views[n].R, views[n].t) for n in names}
-    chosen = select(candidates(model_tracks(model_dir), poses), held)
+    cands = candidates(model_tracks(model_dir), poses)
+    usable = [c for c in select(cands, held_out=()) if c.split]
+    held = holdout_images(names, holdout, seed, usable)
+    chosen = select(cands, held)
     lines: dict[str, list[str]] = {"train": [], "val": []}
     for c in chosen:
         if c.split:

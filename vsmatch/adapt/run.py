@@ -141,7 +141,7 @@ def _adapt(photos: Path, out: Path, s: AdaptSettings, progress: bool, console) -
     if s.k_file is not None and not Path(s.k_file).is_file():
         raise InputError(f"--K file not found: {s.k_file}")
     n_synth, replay_caches = finetune.parse_replay(s.replay)
-    start = load(s.weights)  # a bad --weights fails now, not after the reconstruction
+    load(s.weights)  # a bad --weights fails now, not after the reconstruction
     if out.exists() and not out.is_dir():
         raise InputError(f"--out exists and is not a folder: {out}")
     out.mkdir(parents=True, exist_ok=True)
@@ -188,7 +188,6 @@ def _adapt(photos: Path, out: Path, s: AdaptSettings, progress: bool, console) -
         before = report.evaluate(val_pairs, photos, cameras, [report.DEFAULT_METHOD, *report.classic_methods()],
                                  s.weights, eval_dir / "before.json", **common)
 
-    del start
     trained = finetune.finished(train_dir)
     again = trained is None or trained["wall_s"] < 60.0 * s.minutes - 1e-6
     with st.run("fine-tune", done=not again):
