@@ -103,7 +103,7 @@ def test_auto_gives_the_torch_pose_and_caches_its_graph(tmp_path: Path) -> None:
     assert np.abs(a.scores - b.scores).max() < 1e-3
     again = OnnxPruner(WEIGHTLESS_GRAPH, weights=DEFAULT_WEIGHTS_FILE)
     assert again.optimised_from_cache and again.metadata["weights_sha256"]
-    x = np.concatenate([a.keypoints0[a.matches[:, 0]], a.keypoints1[a.matches[:, 1]]], 1) / 500
+    x = np.concatenate([a.keypoints1[a.matches[:, 0]], a.keypoints2[a.matches[:, 1]]], 1) / 500
     side = np.stack([a.ratios, a.mutual], 1).astype(np.float32)
     img = np.zeros((3, 120, 160), np.float32)
     o1, o2 = auto.pruner(x, img, img, side=side), again(x, img, img, side=side)

@@ -370,7 +370,7 @@ def test_matches_onto_few_keypoints_are_too_few() -> None:
     idx = np.stack([np.arange(200), rng.integers(0, 3, 200)], axis=1)
     m = Matches(idx, np.zeros(200, np.float32), np.full(200, 0.5, np.float32), np.zeros(200, bool))
     cam = Camera(np.array([[500.0, 0, 300], [0, 500, 300], [0, 0, 1]]))
-    with pytest.raises(TooFewMatchesError, match="only 3 distinct keypoints of image 1"):
+    with pytest.raises(TooFewMatchesError, match="only 3 distinct keypoints of image 2"):
         estimate_from_matches(k0, k1, m, cam, cam, method="magsac")
 
 

@@ -11,9 +11,9 @@ import pytest
 from conftest import REPO_ROOT, read_gt_pair, run_cli
 from vsmatch.geometry import rotation_error_deg, translation_error_deg
 
-JSON_KEYS = {"R", "t", "E", "method", "num_matches", "num_inliers", "timings", "keypoints0",
-             "keypoints1", "matches", "scores", "inliers", "threshold", "image0", "image1",
-             "K0", "K1"}
+JSON_KEYS = {"R", "t", "E", "method", "num_matches", "num_inliers", "timings", "keypoints1",
+             "keypoints2", "matches", "scores", "inliers", "threshold", "image1", "image2",
+             "K1", "K2"}
 
 
 def write_matrix(path: Path, M: np.ndarray) -> Path:
@@ -45,13 +45,13 @@ def test_example_pair_all_outputs(example_pair: Path, tmp_path: Path) -> None:
     M = d["num_matches"]
     assert len(d["matches"]) == len(d["scores"]) == len(d["inliers"]) == M > 0
     assert sum(d["inliers"]) == d["num_inliers"]
-    assert np.array(d["keypoints0"]).shape[1] == 2
+    assert np.array(d["keypoints1"]).shape[1] == 2 and np.array(d["keypoints2"]).shape[1] == 2
     assert d["rotation_error_deg"] < 2.0 and d["translation_error_deg"] < 2.0
     T = np.loadtxt(e / "pose_gt.txt")
     assert rotation_error_deg(np.array(d["R"]), T[:3, :3]) == pytest.approx(d["rotation_error_deg"])
     with np.load(tmp_path / "o.npz") as z:
         assert np.allclose(z["R"], d["R"]) and z["inliers"].sum() == d["num_inliers"]
-        assert z["matches"].shape == (M, 2) and z["keypoints0"].dtype == np.float32
+        assert z["matches"].shape == (M, 2) and z["keypoints1"].dtype == np.float32
     img = cv2.imread(str(tmp_path / "o.png"))
     assert img is not None and img.shape == (480, 1280, 3)
 
@@ -89,7 +89,7 @@ def test_real_pair_magsac(shared_data: Path, tmp_path: Path, folder: str, index:
     err = max(rotation_error_deg(np.array(d["R"]), g["T"][:3, :3]),
               translation_error_deg(np.array(d["t"]), g["T"][:3, 3]))
     assert err < 5.0, f"{folder} pair {index}: pose error {err:.2f} deg"
-    assert d["num_matches"] == len(d["keypoints0"]) <= 2000
+    assert d["num_matches"] == len(d["keypoints1"]) <= 2000
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -95,22 +95,22 @@ def test_api_without_K_estimates_the_focal_and_the_calibrated_pose(strecha_pair:
     p = strecha_pair
     est = TwoViewEstimator(method="ratio+poselib")
     res = est.estimate(p["image0"], p["image1"])
-    assert (res.K0_source, res.K1_source) == ("estimated", "estimated") and not res.warnings
+    assert (res.K1_source, res.K2_source) == ("estimated", "estimated") and not res.warnings
     f_gt = p["K0"][0, 0]
-    assert abs(res.K0[0, 0] - f_gt) / f_gt < 0.03 and np.array_equal(res.K0, res.K1)
+    assert abs(res.K1[0, 0] - f_gt) / f_gt < 0.03 and np.array_equal(res.K1, res.K2)
     assert rotation_error_deg(res.R, p["T"][:3, :3]) < 1.0
     assert translation_error_deg(res.t, p["T"][:3, 3]) < 2.0
     # F agrees with E and the K used, for the inliers
-    kp0 = res.keypoints0[res.matches[res.inliers, 0]].astype(np.float64)
-    kp1 = res.keypoints1[res.matches[res.inliers, 1]].astype(np.float64)
+    kp0 = res.keypoints1[res.matches[res.inliers, 0]].astype(np.float64)
+    kp1 = res.keypoints2[res.matches[res.inliers, 1]].astype(np.float64)
     F = res.F
     Fx0 = np.c_[kp0, np.ones(len(kp0))] @ F.T
     d = np.abs(np.sum(np.c_[kp1, np.ones(len(kp1))] * Fx0, axis=1)) / np.hypot(Fx0[:, 0], Fx0[:, 1])
     assert np.median(d) < 1.0  # pixels from the epipolar line
     calib = est.estimate(p["image0"], p["image1"], p["K0"], p["K1"])
-    assert calib.K0_source == "file" and np.array_equal(calib.K0, p["K0"])
+    assert calib.K2_source == "file" and np.array_equal(calib.K1, p["K0"])
     assert rotation_error_deg(res.R, calib.R) < 1.0
-    assert est.estimate(p["image0"], p["image1"], None, p["K1"]).K1_source == "file"
+    assert est.estimate(p["image0"], p["image1"], None, p["K1"]).K2_source == "file"
 
 
 def test_cli_pair_without_K_writes_the_intrinsics_used(strecha_pair: dict, tmp_path: Path) -> None:
@@ -125,11 +125,11 @@ def test_cli_pair_without_K_writes_the_intrinsics_used(strecha_pair: dict, tmp_p
     r = run_cli("pair", img0, p["image1"], "--json", out, "--npz", npz, "-q")
     assert r.returncode == 0, r.stderr
     doc = json.loads(out.read_text())
-    assert doc["K0_source"] == "exif" and doc["K1_source"] in ("estimated", "prior")
-    assert doc["K0"][0][0] == pytest.approx(f35 / 36 * 1536)
+    assert doc["K1_source"] == "exif" and doc["K2_source"] in ("estimated", "prior")
+    assert doc["K1"][0][0] == pytest.approx(f35 / 36 * 1536)
     assert np.array(doc["F"]).shape == (3, 3) and isinstance(doc["warnings"], list)
-    if doc["K1_source"] == "prior":
+    if doc["K2_source"] == "prior":
         assert "not recoverable" in r.stderr
     z = np.load(npz)
-    assert str(z["K0_source"]) == "exif" and z["F"].shape == (3, 3)
-    assert np.allclose(z["K0"], doc["K0"])
+    assert str(z["K1_source"]) == "exif" and z["F"].shape == (3, 3)
+    assert np.allclose(z["K1"], doc["K1"])

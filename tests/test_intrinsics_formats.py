@@ -183,7 +183,7 @@ def test_all_formats_give_the_same_pose_as_the_3x3_file(shared_data: Path, tmp_p
     ref = est.estimate(imgs[0], imgs[1], k3)
     for k in (folder / "calib.txt", tmp_path / "K.yml", ros):
         res = est.estimate(imgs[0], imgs[1], k)
-        assert res.K0_source == "file"
+        assert res.K1_source == "file"
         assert np.array_equal(res.R, ref.R) and np.array_equal(res.t, ref.t), k
 
 

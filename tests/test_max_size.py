@@ -60,7 +60,7 @@ def test_cli_pair_on_a_full_size_photo(shared_data, tmp_path):
                     "--max-size", ms, "--json", out, "-q")
         assert r.returncode == 0, r.stderr
         d = json.loads(out.read_text())
-        kp = np.array(d["keypoints0"])
+        kp = np.array(d["keypoints1"])
         assert kp[:, 0].max() > 1600  # keypoints in the original 3072-pixel frame
         R, t = np.array(d["R"]), np.array(d["t"])
         errs[ms] = (rotation_error_deg(R, p["T"][:3, :3]), translation_error_deg(t, p["T"][:3, 3]))

@@ -90,7 +90,7 @@ def test_call_input_checks(tmp_path: Path) -> None:
         pr(np.zeros((15, 4), np.float32), img, img)
     with pytest.raises(InputError, match="\\(N, 4\\)"):
         pr(np.zeros((100, 3), np.float32), img, img)
-    with pytest.raises(InputError, match="model image 1"):
+    with pytest.raises(InputError, match="model image 2"):
         pr(np.zeros((100, 4), np.float32), img, np.zeros((3, 60, 80), np.float32))
     bad = np.zeros((100, 4), np.float32)
     bad[3, 1] = np.nan
@@ -109,7 +109,7 @@ def test_both_backends_refuse_bad_input_alike(tmp_path: Path, backend: str) -> N
     nan[3, 1] = np.nan
     cases = [(np.zeros((15, 4), np.float32), img, TooFewMatchesError, "at least 16"),
              (np.zeros((100, 3), np.float32), img, InputError, "\\(N, 4\\)"),
-             (np.zeros((100, 4), np.float32), np.zeros((3, 60, 80), np.float32), InputError, "model image 1"),
+             (np.zeros((100, 4), np.float32), np.zeros((3, 60, 80), np.float32), InputError, "model image 2"),
              (nan, img, InputError, "NaN")]
     for xn, img1, error, match in cases:
         with pytest.raises(error, match=match) as e:

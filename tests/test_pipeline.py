@@ -152,7 +152,7 @@ def test_estimate_pose_on_example(example) -> None:
     folder, K, T = example
     res = vsmatch.estimate_pose(folder / "image0.png", folder / "image1.png", K, method="magsac")
     assert G.pose_error_deg(res.R, res.t, T[:3, :3], T[:3, 3]) < 2.0
-    assert res.image_size0 == (640, 480)
+    assert res.image_size1 == (640, 480)
     assert {"read", "sift", "match", "robust", "pose", "total"} <= set(res.timings)
     # Arrays (RGB) give the same result as paths.
     est = vsmatch.TwoViewEstimator(method="magsac")
@@ -161,11 +161,27 @@ def test_estimate_pose_on_example(example) -> None:
     assert np.allclose(res.R, res2.R)
 
 
+def test_images_and_cameras_are_numbered_1_and_2(example) -> None:
+    """estimate_pose(img1, img2, K1=, K2=) as OpenCV's points1, points2: K1 is image 1's camera
+    and comes back as res.K1; K2 defaults to K1."""
+    folder, K, _ = example
+    K2 = K.copy()
+    K2[0, 0] = K2[1, 1] = K[0, 0] * 1.01
+    res = vsmatch.estimate_pose(folder / "image0.png", folder / "image1.png", K1=K, K2=K2, method="magsac")
+    assert np.array_equal(res.K1, K) and np.array_equal(res.K2, K2)
+    assert (res.K1_source, res.K2_source) == ("file", "file")
+    same = vsmatch.estimate_pose(folder / "image0.png", folder / "image1.png", K1=K, method="magsac")
+    assert np.array_equal(same.K2, K)
+    d = same.to_dict()
+    assert {"keypoints1", "keypoints2", "K1", "K2", "K1_source", "K2_source", "image_size1", "image_size2"} <= set(d)
+    assert not {"keypoints0", "K0", "K0_source", "image_size0"} & set(d)
+
+
 def test_intrinsics_for_another_image_size(example, tmp_path: Path) -> None:
     folder, K, _ = example
     cams = tmp_path / "cameras.txt"
     cams.write_text("1 PINHOLE 1280 960 525 525 320 240\n")
-    with pytest.raises(IntrinsicsError, match="1280x960"):
+    with pytest.raises(IntrinsicsError, match="intrinsics of image 1 are for 1280x960"):
         vsmatch.estimate_pose(folder / "image0.png", folder / "image1.png", str(cams))
 
 

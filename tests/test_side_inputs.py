@@ -127,7 +127,7 @@ def test_pipeline_feeds_the_ratio_and_mutual_of_each_match(example_pair, tmp_pat
         pruner.__class__.__call__ = real_call
     np.testing.assert_array_equal(seen["side"][:, 0], res.ratios)
     np.testing.assert_array_equal(seen["side"][:, 1], res.mutual.astype(np.float32))
-    pts = res.keypoints0[res.matches[:, 0]], res.keypoints1[res.matches[:, 1]]
+    pts = res.keypoints1[res.matches[:, 0]], res.keypoints2[res.matches[:, 1]]
     with pytest.raises(VsmatchError, match="side input"):
-        est.estimate_points(*pts, example_pair / "K.txt", img0=example_pair / "image0.png",
-                            img1=example_pair / "image1.png")
+        est.estimate_points(*pts, example_pair / "K.txt", img1=example_pair / "image0.png",
+                            img2=example_pair / "image1.png")

@@ -107,7 +107,7 @@ def _check_matches(mi: np.ndarray) -> None:
         distinct = len(np.unique(mi[:, which]))
         if distinct < MIN_MATCHES:
             raise TooFewMatchesError(
-                f"the {M} matches use only {distinct} distinct keypoints of image {which}; "
+                f"the {M} matches use only {distinct} distinct keypoints of image {which + 1}; "
                 f"at least {MIN_MATCHES} are needed"
             )
 
@@ -244,9 +244,9 @@ def estimate_from_matches(
     scores = est.inliers.astype(np.float32) if est.scores is None else est.scores
     return PoseResult(
         R=R, t=t, E=np.asarray(est.E, np.float64).reshape(3, 3), inliers=est.inliers, scores=scores,
-        keypoints0=k0, keypoints1=k1, matches=mi, method=method, threshold=float(threshold),
+        keypoints1=k0, keypoints2=k1, matches=mi, method=method, threshold=float(threshold),
         timings=timings, ratios=np.asarray(matches.ratios, np.float32),
-        mutual=np.asarray(matches.mutual, bool), K0=cam0.K.copy(), K1=cam1.K.copy(),
+        mutual=np.asarray(matches.mutual, bool), K1=cam0.K.copy(), K2=cam1.K.copy(),
         candidates=est.candidates,
     )
 
@@ -299,7 +299,7 @@ def estimate_with_guesses(
             except EstimationError as exc:
                 warnings.append(f"the estimated focal length gave no pose ({exc}); using "
                                 + ("the prior" if any(free) else "EXIF as it is"))
-    res.K0_source, res.K1_source = sources
+    res.K1_source, res.K2_source = sources
     res.warnings = warnings
     return res
 
@@ -398,8 +398,8 @@ class TwoViewEstimator:
         other with OpenCV's threads. Which is faster depends on the CPU
         (``features.sift_schedule``; docs/benchmarks.md); the features are the same.
         ``timings`` gets the per-image stages summed ("read", "sift", "resize") and the wall
-        time of both images together ("features"). An error of image 0 is raised before one
-        of image 1.
+        time of both images together ("features"). An error of the first image is raised
+        before one of the second.
         """
         t = {} if timings is None else timings
         t0 = time.perf_counter()
@@ -420,19 +420,20 @@ class TwoViewEstimator:
         t["features"] = t.get("features", 0.0) + time.perf_counter() - t0
         return done[0], done[1]
 
-    def estimate(self, img0: Any, img1: Any, K0: CameraLike | None = None,
-                 K1: CameraLike | None = None, method: str | None = None,
+    def estimate(self, img1: Any, img2: Any, K1: CameraLike | None = None,
+                 K2: CameraLike | None = None, method: str | None = None,
                  use_exif: bool = True) -> PoseResult:
-        """Pose of image 1 relative to image 0 (x1 = R x0 + t).
+        """Pose of image 2 relative to image 1 (x2 = R x1 + t), as OpenCV's points1, points2.
 
-        K0/K1: intrinsics (K1 defaults to K0). Without K0 (and K1) an image's K comes from its
-        EXIF (``use_exif``), else its focal length is estimated from the pair
-        (:func:`estimate_with_guesses`); ``PoseResult.K0_source``/``K1_source`` say which.
+        K1/K2: intrinsics of image 1 and image 2 (K2 defaults to K1). Without K1 (and K2) an
+        image's K comes from its EXIF (``use_exif``), else its focal length is estimated from
+        the pair (:func:`estimate_with_guesses`); ``PoseResult.K1_source``/``K2_source`` say which.
         """
         t_start = time.perf_counter()
         timings: dict[str, float] = {}
-        cam0 = as_camera(K0) if K0 is not None else None
-        cam1 = as_camera(K1) if K1 is not None else cam0
+        img0, img1 = img1, img2  # internally the two images are 0 and 1, as their arrays
+        cam0 = as_camera(K1) if K1 is not None else None
+        cam1 = as_camera(K2) if K2 is not None else cam0
         method = self.method if method is None else method
         # The first pair loads the network beside SIFT (given a second CPU): importing torch and
         # reading the weights is mostly Python and SIFT releases the GIL, so the two
@@ -446,9 +447,9 @@ class TwoViewEstimator:
         try:
             f0, f1 = self.features_pair(img0, img1, timings)
             if cam0 is not None:
-                _check_size(cam0, f0.image_size, 0)
+                _check_size(cam0, f0.image_size, 1)
             if cam1 is not None:
-                _check_size(cam1, f1.image_size, 1)
+                _check_size(cam1, f1.image_size, 2)
             guesses = [CameraGuess(cam, "file", image_size=f.image_size) if cam is not None
                        else guess_camera(img, f.image_size, use_exif)
                        for cam, img, f in ((cam0, img0, f0), (cam1, img1, f1))]
@@ -468,15 +469,15 @@ class TwoViewEstimator:
             f0.model_image, f1.model_image, method=method, pruner=pruner,
             threshold=self.threshold, prob=self.prob, max_iters=self.max_iters, timings=timings,
         )
-        res.image_size0, res.image_size1 = f0.image_size, f1.image_size
+        res.image_size1, res.image_size2 = f0.image_size, f1.image_size
         timings["total"] = time.perf_counter() - t_start
         return res
 
-    def estimate_points(self, pts0: np.ndarray, pts1: np.ndarray, K0: CameraLike,
-                        K1: CameraLike | None = None, img0: Any = None, img1: Any = None,
+    def estimate_points(self, points1: np.ndarray, points2: np.ndarray, K1: CameraLike,
+                        K2: CameraLike | None = None, img1: Any = None, img2: Any = None,
                         method: str | None = None, ratios: np.ndarray | None = None,
                         mutual: np.ndarray | None = None) -> PoseResult:
-        """Pose from given pixel correspondences (N, 2) + (N, 2).
+        """Pose from given pixel correspondences (N, 2) + (N, 2), image 1 to image 2 (K2 defaults to K1).
 
         What each method needs besides the points: ``ratio+X`` the ``ratios`` (N,) (Lowe's
         d1/d2 of each match's two nearest descriptor distances); vsformer methods both images
@@ -484,12 +485,12 @@ class TwoViewEstimator:
         weights: ``ratios`` and ``mutual`` (N,) bool, the match is also the nearest neighbour
         from image 2 to image 1). A missing one is an InputError that says what to pass.
         """
-        a = np.asarray(pts0, np.float64).reshape(-1, 2)
-        b = np.asarray(pts1, np.float64).reshape(-1, 2)
+        a = np.asarray(points1, np.float64).reshape(-1, 2)
+        b = np.asarray(points2, np.float64).reshape(-1, 2)
         if len(a) != len(b):
             raise VsmatchError(f"points1 and points2 differ in length: {len(a)} vs {len(b)}")
-        cam0 = as_camera(K0)
-        cam1 = as_camera(K1) if K1 is not None else cam0
+        cam0 = as_camera(K1)
+        cam1 = as_camera(K2) if K2 is not None else cam0
         method = self.method if method is None else method
         prefix, _ = parse_method(method)
         n = len(a)
@@ -501,7 +502,7 @@ class TwoViewEstimator:
                              f"each match, as cv2.BFMatcher.knnMatch(k=2) gives); or {classic}")
         m0 = m1 = None
         if prefix == "vsformer":
-            if img0 is None or img1 is None:
+            if img1 is None or img2 is None:
                 raise InputError(f"method {method} needs image1= and image2= (the network also "
                                  f"sees both images); on points alone use a classic method, {classic}")
             names = getattr(self.pruner, "side_inputs", ())
@@ -513,8 +514,8 @@ class TwoViewEstimator:
                 raise InputError(f"these weights read each match's {' and '.join(lacking)} as side "
                                  f"inputs: pass {' and '.join(what[k] for k in lacking)} "
                                  f"(docs/api.md); or {classic}")
-            m0 = self.features(img0).model_image
-            m1 = self.features(img1).model_image
+            m0 = self.features(img1).model_image
+            m1 = self.features(img2).model_image
         nn = Matches.identity(n)
         matches = Matches(nn.matches, nn.distances,
                           nn.ratios if ratios is None else ratios,
@@ -539,6 +540,7 @@ def _per_match(values: Any, name: str, n: int, dtype) -> np.ndarray | None:
 
 
 def _check_size(cam: Camera, size: tuple[int, int], which: int) -> None:
+    """which: 1 or 2, as the user names the images."""
     if cam.width and cam.height and (cam.width, cam.height) != tuple(size):
         raise IntrinsicsError(
             f"intrinsics of image {which} are for {cam.width}x{cam.height}, "
@@ -546,11 +548,11 @@ def _check_size(cam: Camera, size: tuple[int, int], which: int) -> None:
         )
 
 
-def estimate_pose(img0: Any, img1: Any, K0: CameraLike | None = None,
-                  K1: CameraLike | None = None, method: str = DEFAULT_METHOD,
+def estimate_pose(img1: Any, img2: Any, K1: CameraLike | None = None,
+                  K2: CameraLike | None = None, method: str = DEFAULT_METHOD,
                   **kwargs: Any) -> PoseResult:
-    """The whole flow for one pair: ``TwoViewEstimator(method, **kwargs).estimate(...)``.
-
-    Without K0 the intrinsics come from EXIF or the pair itself (see ``TwoViewEstimator.estimate``).
+    """The whole flow for one pair: ``TwoViewEstimator(method, **kwargs).estimate(...)``; the
+    pose of image 2 relative to image 1 (x2 = R x1 + t). K2 defaults to K1; without K1 the
+    intrinsics come from EXIF or the pair itself (see ``TwoViewEstimator.estimate``).
     """
-    return TwoViewEstimator(method=method, **kwargs).estimate(img0, img1, K0, K1)
+    return TwoViewEstimator(method=method, **kwargs).estimate(img1, img2, K1, K2)

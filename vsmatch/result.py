@@ -17,8 +17,10 @@ class PoseResult:
     """The pose of one pair and what led to it.
 
     R (3, 3), t (3,) unit (x2 = R x1 + t), E (3, 3); inliers (M,) bool and scores (M,) float32
-    per input match; keypoints0 (N0, 2), keypoints1 (N1, 2) float32 pixels; matches (M, 2)
-    int64; timings: seconds per stage.
+    per input match; keypoints1 (N1, 2), keypoints2 (N2, 2) float32 pixels of image 1 and image
+    2; matches (M, 2) int64 [index in keypoints1, index in keypoints2]; timings: seconds per
+    stage. Images are numbered 1 and 2 as in OpenCV's points1, points2 (and the API's img1, img2,
+    K1, K2).
     """
 
     R: np.ndarray
@@ -26,34 +28,34 @@ class PoseResult:
     E: np.ndarray
     inliers: np.ndarray
     scores: np.ndarray
-    keypoints0: np.ndarray
     keypoints1: np.ndarray
+    keypoints2: np.ndarray
     matches: np.ndarray
     method: str
     threshold: float
     timings: dict[str, float] = field(default_factory=dict)
     ratios: np.ndarray | None = None
     mutual: np.ndarray | None = None
-    image_size0: tuple[int, int] | None = None
     image_size1: tuple[int, int] | None = None
+    image_size2: tuple[int, int] | None = None
     # The intrinsics used (see vsmatch/camera/): K (3, 3) of each image, where each came
     # from ('file', 'exif', 'estimated', 'prior'), the warnings of the focal-length estimation,
     # and the matches the robust stage saw (M,) bool (the network's kept set, the ratio test's
     # survivors, or all matches), from which a focal length is estimated.
-    K0: np.ndarray | None = None
     K1: np.ndarray | None = None
-    K0_source: str = "file"
+    K2: np.ndarray | None = None
     K1_source: str = "file"
+    K2_source: str = "file"
     warnings: list[str] = field(default_factory=list)
     candidates: np.ndarray | None = None
 
     @property
     def F(self) -> np.ndarray | None:
-        """Fundamental matrix (3, 3), F = K1⁻ᵀ E K0⁻¹ (x1ᵀ F x0 = 0 in undistorted pixels),
+        """Fundamental matrix (3, 3), F = K2⁻ᵀ E K1⁻¹ (x2ᵀ F x1 = 0 in undistorted pixels),
         unit Frobenius norm; None when the K are unknown."""
-        if self.K0 is None or self.K1 is None:
+        if self.K1 is None or self.K2 is None:
             return None
-        return fundamental_from_essential(self.E, self.K0, self.K1)
+        return fundamental_from_essential(self.E, self.K1, self.K2)
 
     @property
     def num_matches(self) -> int:
@@ -81,16 +83,16 @@ class PoseResult:
             "num_matches": self.num_matches,
             "num_inliers": self.num_inliers,
             "timings": {k: float(v) for k, v in self.timings.items()},
-            "image_size0": list(self.image_size0) if self.image_size0 else None,
             "image_size1": list(self.image_size1) if self.image_size1 else None,
-            "K0": None if self.K0 is None else np.asarray(self.K0).tolist(),
+            "image_size2": list(self.image_size2) if self.image_size2 else None,
             "K1": None if self.K1 is None else np.asarray(self.K1).tolist(),
-            "K0_source": self.K0_source,
+            "K2": None if self.K2 is None else np.asarray(self.K2).tolist(),
             "K1_source": self.K1_source,
+            "K2_source": self.K2_source,
             "F": None if self.F is None else self.F.tolist(),
             "warnings": list(self.warnings),
-            "keypoints0": np.round(self.keypoints0.astype(np.float64), 3).tolist(),
             "keypoints1": np.round(self.keypoints1.astype(np.float64), 3).tolist(),
+            "keypoints2": np.round(self.keypoints2.astype(np.float64), 3).tolist(),
             "matches": self.matches.tolist(),
             "scores": [float(s) for s in self.scores],
             "inliers": [bool(b) for b in self.inliers],
@@ -101,7 +103,7 @@ class PoseResult:
         """The same content as numpy arrays (for .npz)."""
         return {
             "R": self.R, "t": self.t.reshape(3), "E": self.E,
-            "keypoints0": self.keypoints0, "keypoints1": self.keypoints1,
+            "keypoints1": self.keypoints1, "keypoints2": self.keypoints2,
             "matches": self.matches, "scores": self.scores.astype(np.float32),
             "inliers": self.inliers.astype(bool),
             "ratios": (self.ratios if self.ratios is not None
@@ -110,8 +112,8 @@ class PoseResult:
                        else np.zeros(self.num_matches, bool)),
             "method": np.array(self.method), "threshold": np.array(float(self.threshold)),
             "num_matches": np.array(self.num_matches), "num_inliers": np.array(self.num_inliers),
-            **({} if self.K0 is None or self.K1 is None else {
-                "K0": np.asarray(self.K0, np.float64), "K1": np.asarray(self.K1, np.float64),
+            **({} if self.K1 is None or self.K2 is None else {
+                "K1": np.asarray(self.K1, np.float64), "K2": np.asarray(self.K2, np.float64),
                 "F": self.F}),
-            "K0_source": np.array(self.K0_source), "K1_source": np.array(self.K1_source),
+            "K1_source": np.array(self.K1_source), "K2_source": np.array(self.K2_source),
         }

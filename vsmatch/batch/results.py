@@ -102,11 +102,13 @@ def superglue_matches(nn: np.ndarray, inliers: np.ndarray, scores: np.ndarray,
 
 def result_arrays(res: Any, pair: BatchPair, cam0: Camera, cam1: Camera, seconds: float,
                   key: PairKey) -> dict[str, np.ndarray]:
-    """The .npz of one pair: SuperGlue's four keys plus our pose, inlier mask and inputs."""
-    m, conf = superglue_matches(res.matches, res.inliers, res.scores, len(res.keypoints0))
+    """The .npz of one pair: SuperGlue's four keys plus our pose, inlier mask and inputs. The file
+    follows SuperGlue's convention and the pairs file's name0 name1: its keys count the images 0
+    and 1 (``keypoints0`` is ``PoseResult.keypoints1``, the first image's)."""
+    m, conf = superglue_matches(res.matches, res.inliers, res.scores, len(res.keypoints1))
     return {
-        "keypoints0": res.keypoints0.astype(np.float32),
-        "keypoints1": res.keypoints1.astype(np.float32),
+        "keypoints0": res.keypoints1.astype(np.float32),
+        "keypoints1": res.keypoints2.astype(np.float32),
         "matches": m,
         "match_confidence": conf,
         "E": np.asarray(res.E, np.float64), "R": np.asarray(res.R, np.float64),
@@ -118,8 +120,8 @@ def result_arrays(res: Any, pair: BatchPair, cam0: Camera, cam1: Camera, seconds
         # 'file' (--K, --cameras, a pairs file) or self-calibration's 'exif'/'estimated'/'prior'
         "K0_source": np.array(pair.source0 or "file"), "K1_source": np.array(pair.source1 or "file"),
         "image0": np.array(pair.name0), "image1": np.array(pair.name1),
-        "image_size0": np.array(res.image_size0, np.int64),
-        "image_size1": np.array(res.image_size1, np.int64),
+        "image_size0": np.array(res.image_size1, np.int64),
+        "image_size1": np.array(res.image_size2, np.int64),
         "method": np.array(res.method), "threshold": np.array(float(res.threshold)),
         "num_matches": np.array(res.num_matches, np.int64),
         "num_inliers": np.array(res.num_inliers, np.int64),

@@ -99,7 +99,7 @@ class BatchWorker:
                 raise
             out["error"] = failure_reason(exc)
             return out
-        for i, (K, src) in enumerate(((res.K0, res.K0_source), (res.K1, res.K1_source))):
+        for i, (K, src) in enumerate(((res.K1, res.K1_source), (res.K2, res.K2_source))):
             if src == "estimated":
                 out[f"focal{i}"] = float((K[0, 0] + K[1, 1]) / 2.0)
         return out

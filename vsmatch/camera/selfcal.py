@@ -215,7 +215,7 @@ def estimate_focals(
     lo, hi = ESTIMATED_FOCAL_RANGE
     for which, f, size in ((0, f0, size0), (1, f1, size1)):
         if unknown[which] and not (np.isfinite(f) and lo <= f / max(size) <= hi):
-            return fail(f"implausible focal length {f:.4g} px for image {which} "
+            return fail(f"implausible focal length {f:.4g} px for image {which + 1} "
                         f"({f / max(size):.3g} x max(w, h), outside {lo:g}-{hi:g})", n_inl)
     q0, q1 = p0[inl], p1[inl]
     if _homography_explains(q0, q1, threshold):
@@ -287,7 +287,7 @@ def refit_focals(p0: np.ndarray, p1: np.ndarray, guess0: CameraGuess, guess1: Ca
     if not est.ok:
         if not any(free):
             return FocalRefit(None, sources)  # EXIF the pair cannot refine stays as it is
-        which = " and ".join(f"image {i}" for i, s in enumerate(sources) if s == "prior")
+        which = " and ".join(f"image {i + 1}" for i, s in enumerate(sources) if s == "prior")
         return FocalRefit(None, sources, f"focal length of {which} not recoverable from this pair: "
                           f"{est.reason}; using the prior 1.2 x max(w, h) (pass --K for a reliable pose)")
     cams, new_sources = [guess0.camera, guess1.camera], list(sources)

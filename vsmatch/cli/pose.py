@@ -85,7 +85,7 @@ def pair(img1: Path, img2: Path, k_file: Path, k2_file: Path | None, method: str
                   "translation_error_deg": translation_error_deg(res.t, gt[1])}
     if json_out is not None or npz_out is not None:
         doc = res.to_dict()
-        doc.update({"image0": str(img1), "image1": str(img2)})
+        doc.update({"image1": str(img1), "image2": str(img2)})
         if errors:
             doc.update(errors)
         if json_out is not None:
@@ -98,8 +98,8 @@ def pair(img1: Path, img2: Path, k_file: Path, k2_file: Path | None, method: str
     if viz_out is not None:
         scores = res.scores if is_vsformer(res.method) else None
         max_lines = 150  # a readable picture; the legend says how many are drawn
-        canvas = draw_matches(load_image(img1), load_image(img2), res.keypoints0,
-                              res.keypoints1, res.matches, res.inliers, max_lines=max_lines,
+        canvas = draw_matches(load_image(img1), load_image(img2), res.keypoints1,
+                              res.keypoints2, res.matches, res.inliers, max_lines=max_lines,
                               scores=scores, show_outliers=viz_outliers,
                               text=legend(res.method, res.num_inliers, res.num_matches, errors,
                                           shown=min(max_lines, res.num_inliers)))
@@ -120,7 +120,7 @@ def print_result(res, errors: dict | None) -> None:
     info = Table(show_header=False)
     info.add_row("matches", str(res.num_matches))
     info.add_row("inliers", str(res.num_inliers))
-    for i, (K, src) in enumerate(((res.K0, res.K0_source), (res.K1, res.K1_source))):
+    for i, (K, src) in enumerate(((res.K1, res.K1_source), (res.K2, res.K2_source)), start=1):
         if K is not None:
             info.add_row(f"K{i} ({src})", f"fx {K[0, 0]:.2f}  fy {K[1, 1]:.2f}  "
                                           f"cx {K[0, 2]:.2f}  cy {K[1, 2]:.2f}")

@@ -197,7 +197,7 @@ def focal_record(res, cam0, cam1) -> dict[str, Any]:
     """Per-pair focal lengths used (mean of fx, fy), their relative error against the GT in
     percent, where they came from, and the estimation's warnings."""
     rec: dict[str, Any] = {"warnings": list(res.warnings)}
-    for i, (K, src, gt) in enumerate(((res.K0, res.K0_source, cam0), (res.K1, res.K1_source, cam1))):
+    for i, (K, src, gt) in enumerate(((res.K1, res.K1_source, cam0), (res.K2, res.K2_source, cam1))):
         f = 0.5 * (float(K[0, 0]) + float(K[1, 1]))
         rec[f"focal{i}"] = f
         rec[f"focal_err{i}_pct"] = 100.0 * abs(f - gt.mean_focal) / gt.mean_focal

@@ -70,6 +70,6 @@ def checked_input(xn: np.ndarray, img0: np.ndarray, img1: np.ndarray, min_points
     for i, img in enumerate((img0, img1)):
         a = np.asarray(img, np.float32)
         if a.shape != MODEL_IMAGE_SHAPE:
-            raise InputError(f"model image {i} must be (3, 120, 160) RGB 0-255, got {a.shape}")
+            raise InputError(f"model image {i + 1} must be (3, 120, 160) RGB 0-255, got {a.shape}")
         imgs.append(a)
     return xn, imgs[0], imgs[1]
