@@ -28,7 +28,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from vsmatch.errors import InputError
+from vsmatch import __version__
+from vsmatch.errors import InputError, Interrupted
+from vsmatch.files import user_cache_dir, write_bytes_atomic
+from vsmatch.training.build import build_synth
+from vsmatch.training.cache import PairCache
 
 REPLAY = "synth:32"
 REPLAY_SHARE = 0.25
@@ -80,9 +84,6 @@ def replay_paths(n: int, fallback_dir: Path) -> list[tuple[str, int, Path]]:
     """(style, pairs, cache file) of the synthetic replay set of ``n`` pairs: one cache per
     style in the user cache (``vsmatch.files.user_cache_dir("adapt")``, or ``fallback_dir``
     when that is switched off). The files depend only on the style, count and seed."""
-    from vsmatch import __version__
-    from vsmatch.files import user_cache_dir
-
     folder = user_cache_dir("adapt") or fallback_dir
     return [(style, k, folder / f"replay_{style}_{k}_seed{SYNTH_SEED}_v{__version__}.h5")
             for style, k in synth_counts(n)]
@@ -91,8 +92,6 @@ def replay_paths(n: int, fallback_dir: Path) -> list[tuple[str, int, Path]]:
 def synthetic_replay(n: int, fallback_dir: Path, workers: int = 1,
                      progress: Callable[[str, int, int], None] | None = None) -> list[Path]:
     """The synthetic replay set of ``n`` pairs (:func:`replay_paths`), rendered where missing."""
-    from vsmatch.training.build import build_synth
-
     out = []
     for style, k, path in replay_paths(n, fallback_dir):
         if not path.is_file():
@@ -120,8 +119,6 @@ def stream_specs(place: Path, place_pairs: int, replay: list[tuple[Path, int]],
 
 
 def cache_pairs(path: Path) -> int:
-    from vsmatch.training.cache import PairCache
-
     return len(PairCache.open(path))
 
 
@@ -155,9 +152,7 @@ def finetune(train_cache: Path, val_cache: Path, out: str | Path, *, weights: st
     time into ``out`` (Trainer files; best.safetensors is the best validation step). Resumes
     from out/state.pt. A run already finished with at least ``minutes`` is not redone.
     Raises Interrupted (after saving the state) on Ctrl-C / SIGTERM."""
-    from vsmatch.errors import Interrupted
-    from vsmatch.files import write_bytes_atomic
-    from vsmatch.training.train import TrainConfig, Trainer
+    from vsmatch.training.train import TrainConfig, Trainer  # imports torch: only fine-tuning needs it
 
     if not minutes > 0:
         raise InputError(f"--minutes must be positive, got {minutes}")
@@ -232,8 +227,7 @@ def write_weights(best: Path, dest: Path, extra: dict[str, Any]) -> Path:
     :mod:`vsmatch.model.half`), its metadata kept and ``extra`` added."""
     from safetensors.torch import save
 
-    from vsmatch.files import write_bytes_atomic
-    from vsmatch.model.half import half_tensors, stored_dtype_note
+    from vsmatch.model.half import half_tensors, stored_dtype_note  # imports torch, as the line above
     from vsmatch.model.loading import read_safetensors
 
     tensors, meta = read_safetensors(best)

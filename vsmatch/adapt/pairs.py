@@ -33,7 +33,10 @@ from typing import Any
 
 import numpy as np
 
+from vsmatch.colmap import read_model
 from vsmatch.errors import EstimationError, InputError
+from vsmatch.files import write_bytes_atomic
+from vsmatch.training.build import build_real
 
 # A pair must see this many common 3-D points of the model (evidence that the two photos
 # overlap, on top of the poses themselves).
@@ -216,8 +219,6 @@ def distortion_header(dist: np.ndarray) -> str:
 
 
 def _write_text(path: Path, text: str) -> None:
-    from vsmatch.files import write_bytes_atomic
-
     write_bytes_atomic(path, text.encode("utf-8"))
 
 
@@ -264,9 +265,6 @@ def make_pairs(model_dir: str | Path, photos: str | Path, out: str | Path, *,
     ``progress(label, done, total)`` is called while the caches are labelled.
     EstimationError when no training or no validation pair is left.
     """
-    from vsmatch.colmap import read_model
-    from vsmatch.training.build import build_real
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     views = read_model(model_dir)

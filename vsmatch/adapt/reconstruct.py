@@ -13,6 +13,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from vsmatch.batch import BatchSettings, list_images
+from vsmatch.colmap import reconstruct
 from vsmatch.errors import EstimationError, InputError
 
 METHOD = "ratio+poselib"
@@ -44,9 +46,6 @@ def reconstruct_photos(photos: str | Path, out: str | Path, *, k_file: str | Pat
     """Reconstruct ``photos`` into ``out`` (skipped when already finished); returns its
     summary (``vsmatch reconstruct``'s summary.json). EstimationError when fewer than
     MIN_REGISTERED images are registered."""
-    from vsmatch.batch import BatchSettings, list_images
-    from vsmatch.colmap import reconstruct
-
     photos = Path(photos)
     if not photos.is_dir():
         raise InputError(f"PHOTOS must be a folder of photos: {photos}")

@@ -16,14 +16,16 @@ import json
 from pathlib import Path
 from typing import Any
 
+from vsmatch.evaluate import evaluate_file, load_report, paired_auc_difference, pose_errors, write_report
+from vsmatch.files import write_bytes_atomic
+from vsmatch.pipeline import CLASSIC_METHODS
+
 DEFAULT_METHOD = "vsformer+poselib"
 BASELINE = "ratio+poselib"
 
 
 def classic_methods() -> list[str]:
     """Every classic method of the pipeline, alone and after Lowe's ratio test."""
-    from vsmatch.pipeline import CLASSIC_METHODS
-
     return [f"ratio+{m}" for m in CLASSIC_METHODS] + list(CLASSIC_METHODS)
 
 
@@ -31,8 +33,6 @@ def evaluate(pairs_file: Path, photos: Path, cameras: Path, methods: list[str], 
              out_json: Path, *, max_size: int, cache_dir: Path, threads: int, progress: bool,
              console=None) -> dict[str, Any]:
     """``vsmatch eval`` of ``methods`` into ``out_json`` (kept: a rerun reads it back)."""
-    from vsmatch.evaluate import evaluate_file, load_report, write_report
-
     if out_json.is_file():
         return load_report(out_json)
     report = evaluate_file(pairs_file, photos, methods, weights=weights, cameras=cameras,
@@ -44,8 +44,6 @@ def evaluate(pairs_file: Path, photos: Path, cameras: Path, methods: list[str], 
 
 def pair_errors(report: dict[str, Any], method: str) -> list[float]:
     """Per-pair pose errors (degrees, inf for a failure) of ``method`` in an eval report."""
-    from vsmatch.evaluate import pose_errors
-
     rows = [r["methods"][method] for r in report["pairs"]]
     return [float(e) for e in pose_errors([r["err_R"] for r in rows], [r["err_t"] for r in rows])]
 
@@ -57,8 +55,6 @@ def _aucs(summary: dict[str, Any]) -> dict[str, float]:
 def compare(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
     """AUC@5/10/20 per method (the default method twice: starting and adapted weights) and
     the paired differences new - old and new - ratio+poselib at each threshold."""
-    from vsmatch.evaluate import paired_auc_difference
-
     methods = {f"{DEFAULT_METHOD} (start weights)": _aucs(before["methods"][DEFAULT_METHOD]),
                f"{DEFAULT_METHOD} (adapted weights)": _aucs(after["methods"][DEFAULT_METHOD])}
     for m in before["methods"]:
@@ -106,7 +102,5 @@ def render_markdown(doc: dict[str, Any]) -> str:
 
 
 def write_reports(out: Path, doc: dict[str, Any]) -> None:
-    from vsmatch.files import write_bytes_atomic
-
     write_bytes_atomic(out / "report.json", (json.dumps(doc, indent=1, allow_nan=False) + "\n").encode())
     write_bytes_atomic(out / "report.md", render_markdown(doc).encode())

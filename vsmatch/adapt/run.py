@@ -19,6 +19,7 @@ from typing import Any
 
 from vsmatch.errors import InputError, Interrupted
 from vsmatch.features import DEFAULT_MAX_SIZE
+from vsmatch.files import write_bytes_atomic
 
 from . import finetune, pairs, reconstruct, report
 
@@ -48,8 +49,6 @@ _MAY_CHANGE = ("minutes", "workers")
 
 
 def _check_settings(out: Path, s: AdaptSettings) -> None:
-    from vsmatch.files import write_bytes_atomic
-
     path = out / "adapt.json"
     new = {"version": VERSION, **asdict(s)}
     if path.is_file():
@@ -128,7 +127,7 @@ def adapt(photos: str | Path, out: str | Path, settings: AdaptSettings | None = 
 
 
 def _adapt(photos: Path, out: Path, s: AdaptSettings, progress: bool, console) -> dict[str, Any]:
-    from vsmatch.model import load
+    from vsmatch.model import load  # imports torch: `import vsmatch.adapt` (the CLI) must not
 
     if not photos.is_dir():
         raise InputError(f"PHOTOS must be a folder of photos: {photos}")
@@ -232,6 +231,4 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 
 def _write_json(path: Path, doc: dict[str, Any]) -> None:
-    from vsmatch.files import write_bytes_atomic
-
     write_bytes_atomic(path, (json.dumps(doc, indent=1) + "\n").encode())
