@@ -309,9 +309,12 @@ def make_pairs(model_dir: str | Path, photos: str | Path, out: str | Path, *,
     caches, written = {}, {}
     for split in ("train", "val"):
         cb = None if progress is None else (lambda i, n, s=split: progress(f"label {s}", i, n))
-        caches[split], written[split], skip = build_real(
-            out / f"{split}_pairs.txt", photos, out / f"{split}.h5", cameras=cameras,
-            feature_cache=feature_cache, progress=cb, max_size=max_size)
+        try:
+            caches[split], written[split], skip = build_real(
+                out / f"{split}_pairs.txt", photos, out / f"{split}.h5", cameras=cameras,
+                feature_cache=feature_cache, progress=cb, max_size=max_size)
+        except InputError as exc:  # every pair skipped (too few matches): nothing to write
+            raise EstimationError(f"no {split} pair could be labelled ({exc})") from None
         skipped += [f"{split}: {s}" for s in skip]
     return PairsResult(out, held, [n for n in names if n not in set(held)], len(chosen),
                        written["train"], written["val"], caches["train"], caches["val"], cameras, skipped)
