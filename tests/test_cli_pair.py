@@ -13,7 +13,7 @@ from vsmatch.geometry import rotation_error_deg, translation_error_deg
 
 JSON_KEYS = {"R", "t", "E", "method", "num_matches", "num_inliers", "timings", "keypoints1",
              "keypoints2", "matches", "scores", "inliers", "threshold", "image1", "image2",
-             "K1", "K2"}
+             "K1", "K2", "confidence"}
 
 
 def write_matrix(path: Path, M: np.ndarray) -> Path:

@@ -1,7 +1,7 @@
 """The repository's layout contracts: the layers of vsmatch (inference core -> applications ->
 CLI, training in its own subpackage; docs/architecture.md), the library never imports the tools
-package, the package ships only weights and their card, official checkpoints load without
-weights_tools."""
+package, the package ships only weights, their card and the confidence coefficients fitted for
+them, official checkpoints load without weights_tools."""
 from __future__ import annotations
 
 import ast
@@ -62,7 +62,7 @@ def _within(module, prefixes):
 #: The layers (docs/architecture.md). The inference core knows nothing above it; applications
 #: use the core and each other's package interface only (``vsmatch.batch``, not
 #: ``vsmatch.batch.run``); the CLI sits on top; training is its own subpackage.
-CORE = ("vsmatch.camera", "vsmatch.errors", "vsmatch.features", "vsmatch.files", "vsmatch.geometry",
+CORE = ("vsmatch.calibration", "vsmatch.camera", "vsmatch.confidence", "vsmatch.errors", "vsmatch.features", "vsmatch.files", "vsmatch.geometry",
         "vsmatch.methods", "vsmatch.model", "vsmatch.pairs", "vsmatch.pipeline", "vsmatch.result",
         "vsmatch.robust", "vsmatch.runtime", "vsmatch.side", "vsmatch.threads")
 APPLICATIONS = ("vsmatch.adapt", "vsmatch.batch", "vsmatch.colmap", "vsmatch.evaluate", "vsmatch.export",
@@ -156,9 +156,23 @@ def test_library_does_not_import_weights_tools():
 
 def test_package_weights_folder_holds_only_shipped_files():
     files = sorted(p.name for p in (REPO_ROOT / "vsmatch" / "weights").iterdir() if p.name != "__pycache__")
-    # vsformer_graph.onnx: the network's graph without weights (backend auto, < 1 MB)
-    shipped = ("MODEL_CARD.md", "vsformer_graph.onnx")
+    # vsformer_graph.onnx: the network's graph without weights (backend auto, < 1 MB);
+    # confidence.json: vsmatch/confidence.py's coefficients for the shipped weights
+    shipped = ("MODEL_CARD.md", "vsformer_graph.onnx", "confidence.json")
     assert files and all(f.endswith(".safetensors") or f in shipped for f in files), files
+
+
+def test_confidence_coefficients_name_shipped_weights():
+    """confidence.json is small and belongs to a weights file that ships beside it."""
+    import json
+
+    from vsmatch.runtime import weights_digest
+
+    path = REPO_ROOT / "vsmatch" / "weights" / "confidence.json"
+    assert path.is_file() and path.stat().st_size < 20_000
+    sha = json.loads(path.read_text())["weights_sha256"]
+    shipped = {weights_digest(p) for p in path.parent.glob("*.safetensors")}
+    assert sha in shipped
 
 
 def test_official_checkpoint_loads_with_weights_tools_blocked():

@@ -18,7 +18,8 @@ from __future__ import annotations
 from vsmatch import robust
 from vsmatch.errors import InputError
 
-__all__ = ["CLASSIC_METHODS", "DEFAULT_METHOD", "LOWE_RATIO", "METHODS", "is_vsformer", "parse_method"]
+__all__ = ["CLASSIC_METHODS", "DEFAULT_METHOD", "LOWE_RATIO", "METHODS", "REFEREES", "is_vsformer",
+           "parse_method"]
 
 # The method used when none is given (CLI, API, batch): the shipped weights' pruning, then
 # PoseLib's LO-RANSAC on the kept matches.  Held out (vsmatch/weights/MODEL_CARD.md) it had the
@@ -31,16 +32,23 @@ METHODS = (
     *(f"ratio+{m}" for m in CLASSIC_METHODS),
     "vsformer",
     *(f"vsformer+{m}" for m in CLASSIC_METHODS),
+    "vsformer+ratio+poselib",
 )
+# A method that runs two hypotheses and keeps the one with the higher confidence (the first
+# one when no confidence model is available). docs/confidence.md has its figures.
+REFEREES = {"vsformer+ratio+poselib": ("vsformer+poselib", "ratio+poselib")}
 LOWE_RATIO = 0.8
 
 
 def parse_method(method: str) -> tuple[str, str | None]:
     """'magsac' -> ('', 'magsac'); 'ratio+magsac' -> ('ratio', 'magsac');
-    'vsformer' -> ('vsformer', None); 'vsformer+poselib' -> ('vsformer', 'poselib')."""
+    'vsformer' -> ('vsformer', None); 'vsformer+poselib' -> ('vsformer', 'poselib');
+    a referee -> ('vsformer', its name) (it needs the network)."""
     m = str(method).strip().lower()
     if m not in METHODS:
         raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    if m in REFEREES:
+        return "vsformer", m
     if m == "vsformer":
         return "vsformer", None
     if "+" in m:

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from vsmatch import robust, runtime
+from vsmatch import confidence, robust, runtime
 from vsmatch.camera import Camera, CameraLike, as_camera, normalize_points
 from vsmatch.camera.exif import CameraGuess, guess_camera
 from vsmatch.camera.selfcal import refit_focals, unknown_focals
@@ -41,7 +41,15 @@ from vsmatch.features import (
     to_rgb_uint8,
 )
 from vsmatch.geometry import pose_from_essential
-from vsmatch.methods import CLASSIC_METHODS, DEFAULT_METHOD, LOWE_RATIO, METHODS, is_vsformer, parse_method
+from vsmatch.methods import (
+    CLASSIC_METHODS,
+    DEFAULT_METHOD,
+    LOWE_RATIO,
+    METHODS,
+    REFEREES,
+    is_vsformer,
+    parse_method,
+)
 from vsmatch.result import PoseResult
 from vsmatch.side import side_array
 from vsmatch.threads import fixed_opencv_threads
@@ -210,6 +218,10 @@ def estimate_from_matches(
     prefix, rob = parse_method(method)
     method = str(method).strip().lower()
     timings = {} if timings is None else timings
+    if method in REFEREES:
+        return confidence.referee(method, REFEREES[method], lambda m: estimate_from_matches(
+            kpts0, kpts1, matches, cam0, cam1, model_img0, model_img1, m, pruner, threshold,
+            prob, max_iters, ratio, timings))
     mi = np.asarray(matches.matches, np.int64).reshape(-1, 2)
     _check_matches(mi)
     M = len(mi)
@@ -226,8 +238,9 @@ def estimate_from_matches(
     if prefix == "vsformer":
         if model_img0 is None or model_img1 is None:
             raise VsmatchError(f"method {method} needs both images (the network's visual input)")
+        pruner = default_pruner() if pruner is None else pruner
         est = _network(p0, p1, x0n, x1n, matches, cam0, cam1, (model_img0, model_img1),
-                       default_pruner() if pruner is None else pruner, rob, kw, timings)
+                       pruner, rob, kw, timings)
     elif prefix == "ratio":
         est = _ratio(p0, p1, matches, cam0, cam1, rob, ratio, kw, timings)
     else:
@@ -241,14 +254,24 @@ def estimate_from_matches(
             # Too few under the threshold: let the most epipolar-consistent tenth vote.
             vote = _mask(M, np.argsort(est.epi)[: max(robust.MIN_POINTS, M // 10)])
         R, t, _ = pose_from_essential(est.E, x0n, x1n, mask=vote)
+    with _Timer(timings, "confidence"):
+        alt = confidence.alternative_pose(p0, p1, x0n, x1n, matches.ratios, matches.mutual,
+                                          cam0, cam1, prefix, threshold)
+        stats = confidence.statistics(
+            p0, p1, x0n, x1n, R, t, est.E, est.inliers, est.candidates, est.scores,
+            matches.ratios, matches.mutual, robust.mean_focal(cam0, cam1), threshold, prefix,
+            rob, alt)
     scores = est.inliers.astype(np.float32) if est.scores is None else est.scores
-    return PoseResult(
+    res = PoseResult(
         R=R, t=t, E=np.asarray(est.E, np.float64).reshape(3, 3), inliers=est.inliers, scores=scores,
         keypoints1=k0, keypoints2=k1, matches=mi, method=method, threshold=float(threshold),
         timings=timings, ratios=np.asarray(matches.ratios, np.float32),
         mutual=np.asarray(matches.mutual, bool), K1=cam0.K.copy(), K2=cam1.K.copy(),
-        candidates=est.candidates,
+        candidates=est.candidates, confidence_stats=stats,
+        weights_sha256=getattr(pruner, "weights_sha256", None) if prefix == "vsformer" else None,
     )
+    res.update_confidence()
+    return res
 
 
 def estimate_with_guesses(
@@ -278,12 +301,18 @@ def estimate_with_guesses(
     (``CameraGuess.focal_tolerance``); their source stays ``exif``.
     """
     timings = {} if timings is None else timings
+    name = str(method).strip().lower()
+    if name in REFEREES:  # each hypothesis self-calibrates on its own
+        return confidence.referee(name, REFEREES[name], lambda m: estimate_with_guesses(
+            kpts0, kpts1, matches, guess0, guess1, model_img0, model_img1, m, pruner,
+            threshold, prob, max_iters, timings))
     kw = dict(model_img0=model_img0, model_img1=model_img1, method=method, pruner=pruner,
               threshold=threshold, prob=prob, max_iters=max_iters, timings=timings)
     res = estimate_from_matches(kpts0, kpts1, matches, guess0.camera, guess1.camera, **kw)
     warnings = [w for w in (guess0.warning, guess1.warning) if w]
     sources = [guess0.source, guess1.source]
     free, bounded = unknown_focals(guess0, guess1)
+    spread = None
     if any(free) or any(bounded):
         mi = res.matches[_focal_votes(res, matches, method, any(free))]
         p0 = np.asarray(kpts0, np.float64).reshape(-1, 2)[mi[:, 0]]
@@ -295,12 +324,14 @@ def estimate_with_guesses(
         if fit.cameras is not None:
             try:
                 res = estimate_from_matches(kpts0, kpts1, matches, *fit.cameras, **kw)
-                sources = list(fit.sources)
+                sources, spread = list(fit.sources), fit.spread
             except EstimationError as exc:
                 warnings.append(f"the estimated focal length gave no pose ({exc}); using "
                                 + ("the prior" if any(free) else "EXIF as it is"))
     res.K1_source, res.K2_source = sources
     res.warnings = warnings
+    res.focal_spread = spread
+    res.update_confidence()
     return res
 
 

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from vsmatch import confidence
 from vsmatch.geometry import fundamental_from_essential
 
 __all__ = ["PoseResult"]
@@ -48,6 +49,14 @@ class PoseResult:
     K2_source: str = "file"
     warnings: list[str] = field(default_factory=list)
     candidates: np.ndarray | None = None
+    # The probability that max(rotation error, translation-direction error) < 5 degrees
+    # (vsmatch/confidence.py; None without its coefficients), the statistics it came from, the
+    # relative spread of a focal length estimated from the pair (None when none was) and the
+    # digest of the network's weights (None for classic methods).
+    confidence: float | None = None
+    confidence_stats: dict[str, float] | None = None
+    focal_spread: float | None = None
+    weights_sha256: str | None = None
 
     @property
     def F(self) -> np.ndarray | None:
@@ -91,6 +100,7 @@ class PoseResult:
             "K2_source": self.K2_source,
             "F": None if self.F is None else self.F.tolist(),
             "warnings": list(self.warnings),
+            "confidence": None if self.confidence is None else float(self.confidence),
             "keypoints1": np.round(self.keypoints1.astype(np.float64), 3).tolist(),
             "keypoints2": np.round(self.keypoints2.astype(np.float64), 3).tolist(),
             "matches": self.matches.tolist(),
@@ -116,4 +126,15 @@ class PoseResult:
                 "K1": np.asarray(self.K1, np.float64), "K2": np.asarray(self.K2, np.float64),
                 "F": self.F}),
             "K1_source": np.array(self.K1_source), "K2_source": np.array(self.K2_source),
+            "confidence": np.array(np.nan if self.confidence is None else float(self.confidence)),
         }
+
+    def update_confidence(self) -> None:
+        """Recompute ``confidence`` from ``confidence_stats`` with the current K sources and
+        focal spread (the self-calibration path sets those after the pose)."""
+        if self.confidence_stats is None:
+            return
+        self.confidence_stats.update(confidence.intrinsics_statistics(
+            (self.K1_source, self.K2_source), self.focal_spread))
+        family = "vsformer" if self.confidence_stats.get("family_vsformer") else ""
+        self.confidence = confidence.predict(self.confidence_stats, family, self.weights_sha256)

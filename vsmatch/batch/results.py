@@ -126,6 +126,8 @@ def result_arrays(res: Any, pair: BatchPair, cam0: Camera, cam1: Camera, seconds
         "num_matches": np.array(res.num_matches, np.int64),
         "num_inliers": np.array(res.num_inliers, np.int64),
         "time": np.array(float(seconds)),
+        # P[pose error < 5 deg] (vsmatch/confidence.py); NaN when there is no confidence model
+        "confidence": np.array(np.nan if res.confidence is None else float(res.confidence)),
         "timings": np.array(json.dumps({k: float(v) for k, v in res.timings.items()})),
         "stamp0": np.array(key[0]), "stamp1": np.array(key[1]), "cameras": np.array(key[2]),
     }
@@ -133,10 +135,11 @@ def result_arrays(res: Any, pair: BatchPair, cam0: Camera, cam1: Camera, seconds
 
 def make_record(pair: BatchPair, status: str, reason: str | None = None, num_matches: int = 0,
                 num_inliers: int = 0, seconds: float | None = None, result: str | None = None,
-                resumed: bool = False) -> dict[str, Any]:
+                resumed: bool = False, confidence: float | None = None) -> dict[str, Any]:
     """A pair's row of the summary (keys: CONTRIBUTING "Batch")."""
+    conf = None if confidence is None or not math.isfinite(confidence) else float(confidence)
     return {"pair": pair.index, "image0": pair.name0, "image1": pair.name1, "status": status,
-            "num_matches": int(num_matches), "num_inliers": int(num_inliers),
+            "num_matches": int(num_matches), "num_inliers": int(num_inliers), "confidence": conf,
             "time_s": None if seconds is None or not math.isfinite(seconds) else float(seconds),
             "reason": reason, "result": result, "resumed": resumed}
 
@@ -151,7 +154,7 @@ def write_result(layout: Layout, pair: BatchPair, res: Any, cam0: Camera, cam1: 
     write_atomic(path, npz_bytes(result_arrays(res, pair, cam0, cam1, seconds, key)))
     layout.failed(pair).unlink(missing_ok=True)
     return make_record(pair, "ok", None, res.num_matches, res.num_inliers, seconds,
-                       layout.rel(path))
+                       layout.rel(path), confidence=res.confidence)
 
 
 def write_failure(layout: Layout, pair: BatchPair, reason: str, error: str, key: PairKey,
@@ -174,8 +177,10 @@ def _read_result(layout: Layout, pair: BatchPair, p: Path, key: PairKey) -> dict
             return None
         if (str(z["stamp0"]), str(z["stamp1"]), str(z["cameras"])) != key:
             return None
+        # (a result written before confidences existed has none: it stays valid, without one)
+        conf = float(z["confidence"]) if "confidence" in z.files else None
         return make_record(pair, "ok", None, int(z["num_matches"]), int(z["num_inliers"]),
-                           float(z["time"]), layout.rel(p), resumed=True)
+                           float(z["time"]), layout.rel(p), resumed=True, confidence=conf)
 
 
 def _read_failure(layout: Layout, pair: BatchPair, p: Path, key: PairKey) -> dict[str, Any] | None:

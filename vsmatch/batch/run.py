@@ -306,15 +306,20 @@ def run_batch(
     console=None,
     dask: str | None = None,
     dask_scheduler_file: str | Path | None = None,
+    min_confidence: float | None = None,
 ) -> BatchReport:
     """Everything ``vsmatch batch`` does but printing: pairs, features, estimates, summary.
 
     ``dask`` (a scheduler address) or ``dask_scheduler_file``: run the two stages as tasks of
     that Dask cluster instead of ``workers`` local processes (docs/distributed.md).
+    ``min_confidence``: ok pairs whose confidence is below it are listed as unreliable in the
+    summary (their results are saved all the same).
     """
     settings = checked_settings(settings)
     if workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
+    if min_confidence is not None and not 0.0 <= min_confidence <= 1.0:
+        raise InputError(f"--min-confidence must be a probability in [0, 1], got {min_confidence}")
     target = DaskTarget.from_options(dask, dask_scheduler_file)
     if target is not None and workers != 1:
         raise InputError("--workers is for the local pool; with --dask the cluster's workers "
@@ -374,6 +379,7 @@ def run_batch(
                              {n: r for n, (r, _) in failed_images.items()}, layout.out,
                              time.perf_counter() - t_start,
                              computed=len(plan.pending), resumed=plan.resumed,
-                             cameras=camera_source if cams_doc is not None else None)
+                             cameras=camera_source if cams_doc is not None else None,
+                             min_confidence=min_confidence)
         write_summary(report, layout, settings, desc, camera_source, workers, executor)
     return report

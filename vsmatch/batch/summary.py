@@ -15,8 +15,8 @@ from vsmatch.batch.results import Layout, json_bytes, write_atomic
 from vsmatch.batch.settings import BatchSettings
 
 SUMMARY_VERSION = 1
-CSV_COLUMNS = ("pair", "image0", "image1", "status", "num_matches", "num_inliers", "time_s",
-               "reason", "result")
+CSV_COLUMNS = ("pair", "image0", "image1", "status", "num_matches", "num_inliers", "confidence",
+               "time_s", "reason", "result")
 
 
 @dataclass
@@ -31,6 +31,16 @@ class BatchReport:
     resumed: int
     # A run without intrinsics: what it says about its cameras (selfcal.summary_of), else None.
     cameras: dict[str, Any] | None = None
+    # --min-confidence: ok pairs below it are listed as unreliable (their results stay saved)
+    min_confidence: float | None = None
+
+    @property
+    def unreliable(self) -> list[dict[str, Any]]:
+        """The ok pairs whose confidence is below ``min_confidence`` or unknown."""
+        if self.min_confidence is None:
+            return []
+        return [r for r in self.records if r["status"] == "ok"
+                and (r.get("confidence") is None or r["confidence"] < self.min_confidence)]
 
     @property
     def num_failed(self) -> int:
@@ -58,8 +68,8 @@ def write_summary(report: BatchReport, layout: Layout, settings: BatchSettings,
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(CSV_COLUMNS)
     for r in report.records:
-        w.writerow(["" if r[c] is None else (f"{r[c]:.4f}" if c == "time_s" else r[c])
-                    for c in CSV_COLUMNS])
+        w.writerow(["" if r.get(c) is None else (f"{r[c]:.4f}" if c in ("time_s", "confidence")
+                                                 else r[c]) for c in CSV_COLUMNS])
     write_atomic(layout.csv, buf.getvalue().encode())
     doc = {
         "version": SUMMARY_VERSION,
@@ -76,6 +86,8 @@ def write_summary(report: BatchReport, layout: Layout, settings: BatchSettings,
         "elapsed_s": report.elapsed,
         "pairs_per_s": report.rate,
         "failed_images": report.failed_images,
+        "min_confidence": report.min_confidence,
+        "unreliable": [r["pair"] for r in report.unreliable],
         "pairs": report.records,
     }
     write_atomic(layout.json, json_bytes(doc))
@@ -103,11 +115,9 @@ def camera_lines(cameras: dict[str, Any] | None) -> list[str]:
 
 
 def render_summary(report: BatchReport, max_rows: int = 20):
-    """One count line, a self-calibrated run's cameras, then a rich table of the failed pairs
-    (at most ``max_rows``)."""
-    from rich import box
+    """One count line, a self-calibrated run's cameras, the unreliable pairs (below
+    ``min_confidence``) and the failed pairs as rich tables (at most ``max_rows`` each)."""
     from rich.console import Group
-    from rich.table import Table
     from rich.text import Text
 
     rate = f", {report.rate:.2f} pairs/s" if report.rate else ""
@@ -118,14 +128,28 @@ def render_summary(report: BatchReport, max_rows: int = 20):
         line = Text("\n".join([line.plain, "no intrinsics given: cameras calibrated from the pairs "
                                f"({report.out / 'cameras.json'})", *(f"  {c}" for c in cams)]))
     failed = [r for r in report.records if r["status"] != "ok"]
-    if not failed:
-        return line
+    low = report.unreliable
+    parts: list[Any] = [line]
+    if low:
+        parts.append(Text(f"{len(low)} unreliable (confidence below {report.min_confidence:g}; "
+                          "their results are saved):"))
+        parts.append(_pairs_table(low, max_rows, "confidence",
+                                  lambda r: "unknown" if r["confidence"] is None else f"{r['confidence']:.3f}"))
+    if failed:
+        parts.append(_pairs_table(failed, max_rows, "reason", lambda r: r["reason"] or ""))
+    return parts[0] if len(parts) == 1 else Group(*parts)
+
+
+def _pairs_table(rows: list[dict[str, Any]], max_rows: int, column: str, value):
+    from rich import box
+    from rich.table import Table
+
     table = Table(box=box.SIMPLE_HEAD)
     table.add_column("image0")
     table.add_column("image1")
-    table.add_column("reason", overflow="fold")
-    for r in failed[:max_rows]:
-        table.add_row(r["image0"], r["image1"], r["reason"] or "")
-    if len(failed) > max_rows:
-        table.add_row("…", "…", f"{len(failed) - max_rows} more in summary.csv")
-    return Group(line, table)
+    table.add_column(column, overflow="fold")
+    for r in rows[:max_rows]:
+        table.add_row(r["image0"], r["image1"], value(r))
+    if len(rows) > max_rows:
+        table.add_row("…", "…", f"{len(rows) - max_rows} more in summary.csv")
+    return table

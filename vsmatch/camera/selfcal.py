@@ -34,7 +34,9 @@ class FocalEstimate:
     """The focal lengths of a pair (pixels; None for an image whose focal was given).
 
     ok: False when the focal length is not recoverable (``reason`` says why); method:
-    'shared_focal', 'fundamental' or 'one_focal'; num_inliers: matches that support it.
+    'shared_focal', 'fundamental' or 'one_focal'; num_inliers: matches that support it;
+    spread: the relative standard deviation of the estimate read off the cost profile,
+    log(PROFILE_FACTOR) / sqrt(its smallest rise in chi-square units) (None when not measured).
     """
 
     focal0: float | None
@@ -43,6 +45,7 @@ class FocalEstimate:
     reason: str | None
     method: str
     num_inliers: int = 0
+    spread: float | None = None
 
 
 def _pp(size: tuple[int, int]) -> np.ndarray:
@@ -89,8 +92,10 @@ PROFILE_FACTOR = 1.5
 PROFILE_MIN_RISE = 9.0
 
 
-def _check_profile(p0, p1, R, t, f0, f1, size0, size1, unknown: tuple[bool, bool]) -> str | None:
-    """None when the cost curve has a clear minimum at the estimate, else the reason it is flat."""
+def _check_profile(p0, p1, R, t, f0, f1, size0, size1,
+                   unknown: tuple[bool, bool]) -> tuple[str | None, float]:
+    """(None when the cost curve has a clear minimum at the estimate, else the reason it is
+    flat; the smallest rise of the cost at the scaled focal lengths, chi-square units)."""
     base = _profile_cost(p0, p1, R, t, f0, f1, size0, size1)
     sigma2 = max(base / max(len(p0) - 6, 1), 1e-6)
     scalings = []
@@ -101,14 +106,16 @@ def _check_profile(p0, p1, R, t, f0, f1, size0, size1, unknown: tuple[bool, bool
             if unknown[which]:
                 scalings += [((s, 1.0) if which == 0 else (1.0, s))
                              for s in (1 / PROFILE_FACTOR, PROFILE_FACTOR)]
+    rises = []
     for s0, s1 in scalings:
         rise = (_profile_cost(p0, p1, R, t, f0 * s0, f1 * s1, size0, size1) - base) / sigma2
+        rises.append(rise)
         if rise < PROFILE_MIN_RISE:
             return ("the matches fit a focal length {:.0f}% {} as well (flat cost: forward or "
                     "sideways motion with parallel optical axes, or optical axes that meet)").format(
                         100 * abs(max(s0, s1, 1 / min(s0, s1)) - 1),
-                        "larger" if max(s0, s1) > 1 else "smaller")
-    return None
+                        "larger" if max(s0, s1) > 1 else "smaller"), rise
+    return None, min(rises)
 
 
 def _pose_from_F(F, p0, p1, f0, f1, size0, size1):
@@ -221,11 +228,11 @@ def estimate_focals(
     if _homography_explains(q0, q1, threshold):
         return fail("the matches fit one homography (one plane, or a rotation without "
                     "translation): the focal length is not determined", n_inl)
-    flat = _check_profile(q0, q1, R, t, f0, f1, size0, size1, unknown)
+    flat, rise = _check_profile(q0, q1, R, t, f0, f1, size0, size1, unknown)
     if flat is not None:
         return fail(flat, n_inl)
     return FocalEstimate(f0 if unknown[0] else None, f1 if unknown[1] else None, True, None,
-                         method, n_inl)
+                         method, n_inl, spread=math.log(PROFILE_FACTOR) / math.sqrt(max(rise, 1e-12)))
 
 
 def same_camera(g0: CameraGuess, g1: CameraGuess) -> bool:
@@ -252,11 +259,13 @@ def unknown_focals(guess0: CameraGuess, guess1: CameraGuess) -> tuple[list[bool]
 @dataclass
 class FocalRefit:
     """What a pair says about its focal lengths: ``cameras`` to estimate again with (None: keep
-    the first pass) and their ``sources``; ``warning`` when a prior stays."""
+    the first pass) and their ``sources``; ``warning`` when a prior stays; ``spread``: the
+    estimate's relative spread (``FocalEstimate.spread``; None when nothing was estimated)."""
 
     cameras: tuple[Camera, Camera] | None
     sources: tuple[str, str]
     warning: str | None = None
+    spread: float | None = None
 
 
 def _as_centred(pts_px: np.ndarray, cam: Camera, size: tuple[int, int]) -> np.ndarray:
@@ -301,4 +310,4 @@ def refit_focals(p0: np.ndarray, p1: np.ndarray, guess0: CameraGuess, guess1: Ca
         else:
             new_sources[i] = "estimated"
         cams[i] = centred_camera(f, g.size)
-    return FocalRefit((cams[0], cams[1]), (new_sources[0], new_sources[1]))
+    return FocalRefit((cams[0], cams[1]), (new_sources[0], new_sources[1]), spread=est.spread)

@@ -7,8 +7,10 @@ from pathlib import Path
 import click
 
 from vsmatch import evaluate as ev
+from vsmatch.calibration import require_matplotlib
 from vsmatch.cli.app import main
 from vsmatch.cli.options import check_network_files, max_size_option, network_options, precision_option
+from vsmatch.errors import InputError
 
 
 @main.command("eval")
@@ -41,6 +43,8 @@ from vsmatch.cli.options import check_network_files, max_size_option, network_op
               help="Keep SIFT features on disk between runs (.npz per image).")
 @click.option("--json", "json_out", type=click.Path(path_type=Path), default=None,
               help="Write the report (summaries and per-pair errors) as JSON.")
+@click.option("--plot", "plot_out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the confidence's reliability diagram (PNG; needs matplotlib).")
 @max_size_option
 @precision_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no table.")
@@ -48,11 +52,17 @@ def eval(pairs_file: Path, root: Path, methods: str, weights: str, backend: str,
              onnx_file: Path | None, device: str, threshold: float, cameras: Path | None,
              pair_filter: str | None, every: int, max_pairs: int | None, workers: int,
              threads: int, cache_dir: Path | None, json_out: Path | None, max_size: int,
-             quiet: bool, intrinsics: str = "gt", precision: str = "auto") -> None:
+             quiet: bool, intrinsics: str = "gt", precision: str = "auto",
+             plot_out: Path | None = None) -> None:
     """Evaluate methods on a pairs file with ground truth (AUC, mAP, errors, P/R/F, time)."""
     from rich.console import Console
 
     method_list = ev.parse_methods(methods)
+    for out_file in (json_out, plot_out):
+        if out_file is not None and not out_file.parent.is_dir():
+            raise InputError(f"output folder does not exist: {out_file.parent}")
+    if plot_out is not None:
+        require_matplotlib()  # before the run, not after it
     if any(m.startswith("vsformer") for m in method_list):
         check_network_files(None, weights, backend, onnx_file, precision, device)
     # Progress on stderr, the table on stdout; a log file gets the full-width table.
@@ -66,9 +76,12 @@ def eval(pairs_file: Path, root: Path, methods: str, weights: str, backend: str,
     )
     if json_out is not None:
         ev.write_report(report, json_out)
+    if plot_out is not None:
+        ev.plot_calibration(report, plot_out)
     if not quiet:
         out = Console()
         if not out.is_terminal:
             out = Console(width=160)
         title = f"{pairs_file} ({report['num_pairs']} pairs)"
         out.print(ev.render_table(report, title=title))
+        out.print(ev.render_calibration(report))

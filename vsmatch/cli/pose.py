@@ -9,6 +9,7 @@ import numpy as np
 import vsmatch.batch
 from vsmatch import colmap
 from vsmatch.camera import load_camera, load_cameras
+from vsmatch.confidence import WARN_BELOW, low_confidence_reason
 from vsmatch.cli.app import main
 from vsmatch.cli.options import (check_image_files, check_network_files, interrupted, load_pose_file,
                                  max_size_option, method_option, network_options, precision_option,
@@ -78,6 +79,10 @@ def pair(img1: Path, img2: Path, k_file: Path, k2_file: Path | None, method: str
     res = est.estimate(img1, img2, cam0, cam1, use_exif=not no_exif)
     for warning in [] if quiet else res.warnings:
         click.echo(f"warning: {warning}", err=True)
+    if not quiet and res.confidence is not None and res.confidence < WARN_BELOW:
+        reason = low_confidence_reason(res.confidence_stats or {}, (res.K1_source, res.K2_source))
+        click.echo(f"warning: low confidence {res.confidence:.2f} that the pose is within 5°: "
+                   f"{reason}", err=True)
 
     errors = None
     if gt is not None:
@@ -120,6 +125,8 @@ def print_result(res, errors: dict | None) -> None:
     info = Table(show_header=False)
     info.add_row("matches", str(res.num_matches))
     info.add_row("inliers", str(res.num_inliers))
+    if res.confidence is not None:
+        info.add_row("confidence", f"{res.confidence:.3f} = P(pose error < 5°)")
     for i, (K, src) in enumerate(((res.K1, res.K1_source), (res.K2, res.K2_source)), start=1):
         if K is not None:
             info.add_row(f"K{i} ({src})", f"fx {K[0, 0]:.2f}  fy {K[1, 1]:.2f}  "
@@ -177,6 +184,9 @@ def print_result(res, errors: dict | None) -> None:
 @click.option("--sfm-features", default=None, type=int,
               help="With --colmap: SIFT keypoints per image in the database, matched under each "
                    "pair's pose (as reconstruct; default 8000, 0 = the batch's own and inliers).")
+@click.option("--min-confidence", default=None, type=float, metavar="P",
+              help="List the pairs whose confidence (P[pose error < 5°]) is below P as "
+                   "unreliable in the summary; their results are saved all the same.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no table.")
 def batch(source: Path, out_dir: Path, pairs_file: Path | None, root: Path | None,
               dask_address: str | None, dask_scheduler_file: Path | None,
@@ -184,7 +194,7 @@ def batch(source: Path, out_dir: Path, pairs_file: Path | None, root: Path | Non
               threshold: float, prob: float, max_iters: int, weights: str, backend: str,
               onnx_file: Path | None, device: str, workers: int, cache_dir: Path | None,
               max_size: int, precision: str, quiet: bool, colmap_db: Path | None = None,
-              sfm_features: int | None = None) -> None:
+              sfm_features: int | None = None, min_confidence: float | None = None) -> None:
     """Relative poses of many pairs: a folder of images (paired by --pairing) or a pairs file.
 
     Resumable (a rerun skips finished pairs); a failed pair is recorded with its reason and the
@@ -206,7 +216,8 @@ def batch(source: Path, out_dir: Path, pairs_file: Path | None, root: Path | Non
             source, out_dir, pairs_file=pairs_file, root=root, pairing=pairing,
             k_file=k_file, cameras=cameras, settings=settings, workers=workers,
             cache_dir=cache_dir, progress=not quiet, console=Console(stderr=True),
-            dask=dask_address, dask_scheduler_file=dask_scheduler_file)
+            dask=dask_address, dask_scheduler_file=dask_scheduler_file,
+            min_confidence=min_confidence)
     except KeyboardInterrupt:
         raise interrupted(out_dir) from None
     if not quiet:
@@ -215,11 +226,14 @@ def batch(source: Path, out_dir: Path, pairs_file: Path | None, root: Path | Non
         out.print(f"results in {out_dir / 'pairs'}, summary in {out_dir / 'summary.csv'}")
     if colmap_db is not None:
         db, _ = colmap.export_database(
-            out_dir, colmap_db, sfm_features=colmap.SFM_FEATURES if sfm_features is None else sfm_features)
+            out_dir, colmap_db, sfm_features=colmap.SFM_FEATURES if sfm_features is None else sfm_features,
+            min_confidence=min_confidence)
         if not quiet:
+            low = (f", {db.num_low_confidence} below confidence {min_confidence:g} left without "
+                   "a two-view geometry" if min_confidence is not None else "")
             Console().print(f"COLMAP database {db.path}: {db.num_images} images, {db.num_cameras} "
                             f"camera(s), {db.num_pairs} pairs ({db.num_verified} with "
-                            f"{colmap.MIN_NUM_INLIERS}+ inliers)")
+                            f"{colmap.MIN_NUM_INLIERS}+ inliers{low})")
     if report.num_failed:
         raise PartialFailure(f"{report.num_failed} of {len(report.records)} pairs failed; "
                              f"reasons in {out_dir / 'summary.csv'}")
@@ -251,6 +265,9 @@ def batch(source: Path, out_dir: Path, pairs_file: Path | None, root: Path | Non
 @click.option("--sfm-features", default=None, type=int,
               help="SIFT keypoints per image in the database, matched under each pair's pose "
                    "(guided matching; default 8000, 0 = the batch's own 2000 and inliers).")
+@click.option("--min-confidence", default=None, type=float, metavar="P",
+              help="Pairs whose confidence (P[pose error < 5°]) is below P get no two-view "
+                   "geometry in the database (the mapper ignores them); the count is reported.")
 @click.option("--workers", default=1, show_default=True, type=int,
               help="Processes running pairs in parallel; also the mapper's threads.")
 @max_size_option
@@ -260,7 +277,7 @@ def reconstruct(images: Path, out_dir: Path, k_file: Path | None, cameras: Path 
                     pairing: str | None, method: str | None, threshold: float, weights: str,
                     backend: str, onnx_file: Path | None, device: str, mapper: str,
                     min_inliers: int, sfm_features: int | None, workers: int, max_size: int,
-                    precision: str, quiet: bool) -> None:
+                    precision: str, quiet: bool, min_confidence: float | None = None) -> None:
     """A COLMAP sparse model of a folder of photos, with vsmatch's pairs as its matches.
 
     Runs `vsmatch batch` into OUT/batch (resumable), writes OUT/database.db (COLMAP's
@@ -278,7 +295,8 @@ def reconstruct(images: Path, out_dir: Path, k_file: Path | None, cameras: Path 
                                  settings=settings, workers=workers, mapper=mapper,
                                  min_inliers=min_inliers,
                                  sfm_features=colmap.SFM_FEATURES if sfm_features is None else sfm_features,
-                                 progress=not quiet, console=Console(stderr=True))
+                                 min_confidence=min_confidence, progress=not quiet,
+                                 console=Console(stderr=True))
     except KeyboardInterrupt:
         raise interrupted(out_dir) from None
     if not quiet:

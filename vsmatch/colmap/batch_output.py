@@ -36,7 +36,8 @@ class ExportImage:
 @dataclass
 class ExportPair:
     """One successful pair: raw NN matches (M, 2) int64 into the images' keypoints, the
-    inlier mask (M,) bool of vsmatch's estimate, its E (3, 3) and pose x1 = R x0 + t."""
+    inlier mask (M,) bool of vsmatch's estimate, its E (3, 3) and pose x1 = R x0 + t, and the
+    pose's confidence (None: unknown)."""
 
     name0: str
     name1: str
@@ -45,6 +46,7 @@ class ExportPair:
     E: np.ndarray
     R: np.ndarray
     t: np.ndarray
+    confidence: float | None = None
 
     @property
     def num_inliers(self) -> int:
@@ -95,6 +97,14 @@ def _add_image(images: dict[str, ExportImage], name: str, kpts: np.ndarray, size
         raise InputError(f"{where}: image {name} has different intrinsics in different pairs")
 
 
+def _confidence_of(z) -> float | None:
+    """A result's confidence; None when it has none (written before confidences, or NaN)."""
+    if "confidence" not in z.files:
+        return None
+    c = float(z["confidence"])
+    return c if np.isfinite(c) else None
+
+
 def read_batch_output(batch_dir: str | Path) -> BatchExport:
     """The images, keypoints and successful pairs of a finished ``vsmatch batch`` folder.
 
@@ -133,7 +143,8 @@ def read_batch_output(batch_dir: str | Path) -> BatchExport:
                 pairs.append(ExportPair(n0, n1, np.asarray(z["nn_matches"], np.int64).reshape(-1, 2),
                                         np.asarray(z["inliers"], bool).reshape(-1),
                                         np.asarray(z["E"], np.float64), np.asarray(z["R"], np.float64),
-                                        np.asarray(z["t"], np.float64).reshape(3)))
+                                        np.asarray(z["t"], np.float64).reshape(3),
+                                        _confidence_of(z)))
         except (OSError, ValueError, KeyError) as exc:
             raise InputError(f"cannot read batch result {path}: {exc}") from None
     for name in sorted(seen - set(images) - set(left_out)):

@@ -58,11 +58,18 @@ class DatabaseStats:
     num_verified: int
     num_inlier_matches: int
     calibrated: bool
+    # pairs whose two-view geometry was not written: confidence below min_confidence
+    num_low_confidence: int = 0
 
 
 def write_database(export: BatchExport, db_path: str | Path, *, calibrated: bool = True,
-                   min_inliers: int = MIN_NUM_INLIERS) -> DatabaseStats:
+                   min_inliers: int = MIN_NUM_INLIERS,
+                   min_confidence: float | None = None) -> DatabaseStats:
     """The COLMAP database of ``export`` at ``db_path`` (replaced atomically).
+
+    min_confidence: a pair whose confidence is below it keeps its matches but gets no two-view
+    geometry, so the mapper never uses it (counted in ``num_low_confidence``); a pair without
+    a confidence is written.
 
     calibrated=True: the intrinsics are known (``has_prior_focal_length``), two-view
     geometries are CALIBRATED with E and ``cam2_from_cam1``. False (estimated intrinsics):
@@ -83,7 +90,7 @@ def write_database(export: BatchExport, db_path: str | Path, *, calibrated: bool
     try:
         db = pycolmap.Database.open(str(tmp))
         try:
-            stats = _fill_database(db, export, calibrated, min_inliers, pycolmap)
+            stats = _fill_database(db, export, calibrated, min_inliers, pycolmap, min_confidence)
         finally:
             db.close()
         os.replace(tmp, db_path)
@@ -96,7 +103,7 @@ def write_database(export: BatchExport, db_path: str | Path, *, calibrated: bool
 
 
 def _fill_database(db, export: BatchExport, calibrated: bool, min_inliers: int,
-                   pycolmap) -> DatabaseStats:
+                   pycolmap, min_confidence: float | None = None) -> DatabaseStats:
     cam_ids: dict[tuple, int] = {}
     image_ids: dict[str, int] = {}
     colmap_K: dict[str, np.ndarray] = {}
@@ -124,11 +131,14 @@ def _fill_database(db, export: BatchExport, calibrated: bool, min_inliers: int,
         Kc = cam.K.copy()
         Kc[:2, 2] += 0.5
         colmap_K[name] = Kc
-    verified = inliers_total = 0
+    verified = inliers_total = low = 0
     for p in export.pairs:
         i0, i1 = image_ids[p.name0], image_ids[p.name1]
         nn = p.nn_matches.astype(np.uint32)
         db.write_matches(i0, i1, nn)
+        if min_confidence is not None and p.confidence is not None and p.confidence < min_confidence:
+            low += 1
+            continue
         tvg = pycolmap.TwoViewGeometry()
         tvg.inlier_matches = nn[p.inliers]
         if calibrated:
@@ -142,12 +152,13 @@ def _fill_database(db, export: BatchExport, calibrated: bool, min_inliers: int,
         verified += p.num_inliers >= min_inliers
         inliers_total += p.num_inliers
     return DatabaseStats(Path(), len(cam_ids), len(image_ids), len(export.pairs), int(verified),
-                         int(inliers_total), calibrated)
+                         int(inliers_total), calibrated, low)
 
 
 def export_database(batch_dir: str | Path, db_path: str | Path, *,
                     calibrated: bool | None = None, sfm_features: int = SFM_FEATURES,
-                    min_inliers: int = MIN_NUM_INLIERS) -> tuple[DatabaseStats, BatchExport]:
+                    min_inliers: int = MIN_NUM_INLIERS,
+                    min_confidence: float | None = None) -> tuple[DatabaseStats, BatchExport]:
     """``vsmatch batch --colmap DB``: the database of a finished batch output folder.
     ``calibrated`` None: calibrated unless the batch estimated its cameras from the photos.
     ``sfm_features`` > 0: the dense keypoints and guided matches of ``densify`` (cached in
@@ -164,4 +175,5 @@ def export_database(batch_dir: str | Path, db_path: str | Path, *,
         export = densify(export, export.image_root, Path(batch_dir) / "sfm_features",
                          num_features=sfm_features, max_size=run.get("max_size"),
                          threshold=float(run.get("threshold", 1.0)), min_inliers=min_inliers)
-    return write_database(export, db_path, calibrated=calibrated, min_inliers=min_inliers), export
+    return write_database(export, db_path, calibrated=calibrated, min_inliers=min_inliers,
+                          min_confidence=min_confidence), export

@@ -86,7 +86,7 @@ def densify(export: BatchExport, image_root: str | Path, cache_dir: str | Path, 
     for p in export.pairs:
         if p.num_inliers < min_inliers:
             pairs.append(ExportPair(p.name0, p.name1, np.zeros((0, 2), np.int64),
-                                    np.zeros(0, bool), p.E, p.R, p.t))
+                                    np.zeros(0, bool), p.E, p.R, p.t, p.confidence))
             continue
         f0, f1 = feats[p.name0], feats[p.name1]
         nn = match_nn(f0, f1)
@@ -96,6 +96,6 @@ def densify(export: BatchExport, image_root: str | Path, cache_dir: str | Path, 
         if inl.sum() < p.num_inliers:
             m = _own_inliers_in(p, dense_index[p.name0], dense_index[p.name1])
             inl = np.ones(len(m), bool)
-        pairs.append(ExportPair(p.name0, p.name1, m, inl, p.E, p.R, p.t))
+        pairs.append(ExportPair(p.name0, p.name1, m, inl, p.E, p.R, p.t, p.confidence))
     return BatchExport(images, pairs, dict(export.left_out), export.image_root,
                        self_calibrated=export.self_calibrated)

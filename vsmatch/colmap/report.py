@@ -51,7 +51,8 @@ class ReconstructReport:
                 "path": str(self.database.path), "num_cameras": self.database.num_cameras,
                 "num_images": self.database.num_images, "num_pairs": self.database.num_pairs,
                 "num_inlier_matches": self.database.num_inlier_matches,
-                "calibrated": self.database.calibrated},
+                "calibrated": self.database.calibrated,
+                "num_low_confidence": self.database.num_low_confidence},
             "models": [m.as_dict() for m in self.models],
             "left_out": dict(sorted(self.left_out.items(), key=lambda kv: natural_order(kv[0]))),
             "timings_s": self.timings,
@@ -74,7 +75,7 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
                 cameras: str | Path | None = None, pairing: str | None = None,
                 settings=None, workers: int = 1, mapper: str = "incremental",
                 min_inliers: int = MIN_NUM_INLIERS, intrinsics_estimated: bool = False,
-                sfm_features: int = SFM_FEATURES,
+                sfm_features: int = SFM_FEATURES, min_confidence: float | None = None,
                 progress: bool = False,
                 console=None) -> ReconstructReport:
     """Folder of photos -> DIR/batch (vsmatch batch), DIR/database.db, DIR/sparse/N, summary.
@@ -82,7 +83,9 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
     ``cameras`` may be a COLMAP sparse model folder (its intrinsics are used).
     ``intrinsics_estimated``: the intrinsics are guesses (EXIF / estimated): the database gets
     F / UNCALIBRATED and bundle adjustment refines focal length and distortion.
-    Raises EstimationError (after writing the summary) when the mapper registers nothing.
+    ``min_confidence``: pairs whose confidence is below it get no two-view geometry in the
+    database (``write_database``). Raises EstimationError (after writing the summary) when the
+    mapper registers nothing.
     """
     if mapper not in MAPPERS:
         raise InputError(f"bad --mapper {mapper!r}: use one of {', '.join(MAPPERS)}")
@@ -94,6 +97,8 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
         raise InputError(f"{images} has {len(names)} image(s); at least 2 are needed")
     if min_inliers < 1:
         raise InputError(f"--min-inliers must be >= 1, got {min_inliers}")
+    if min_confidence is not None and not 0.0 <= min_confidence <= 1.0:
+        raise InputError(f"--min-confidence must be a probability in [0, 1], got {min_confidence}")
     if sfm_features < 0:
         raise InputError(f"--sfm-features must be >= 0, got {sfm_features}")
     if out.exists() and not out.is_dir():
@@ -126,7 +131,7 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
     timings["guided matching"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     db = write_database(export, out / "database.db", calibrated=not intrinsics_estimated,
-                        min_inliers=min_inliers)
+                        min_inliers=min_inliers, min_confidence=min_confidence)
     timings["database"] += time.perf_counter() - t0
     t0 = time.perf_counter()
     models = run_mapper(db.path, images, out / "sparse", mapper=mapper,
@@ -142,7 +147,7 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
             left[n] = ("not registered by the mapper" if where is None
                        else f"registered only in the smaller model sparse/{where}")
     s = {**report_settings(report, pairing, mapper), "min_inliers": min_inliers,
-         "sfm_features": sfm_features}
+         "sfm_features": sfm_features, "min_confidence": min_confidence}
     rep = ReconstructReport(out, len(names), report, db, models, left, timings, mapper, s)
     write_summary(rep)
     if not models:
@@ -177,6 +182,10 @@ def render_report(rep: ReconstructReport):
                   _fmt(m.mean_observations_per_image, 1))
     times = Text("seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in rep.timings.items()))
     parts = [head, t, times]
+    if rep.database is not None and rep.settings.get("min_confidence") is not None:
+        parts.append(Text(f"{rep.database.num_low_confidence} pair(s) below confidence "
+                          f"{rep.settings['min_confidence']:g}: not in the database's two-view "
+                          "geometries"))
     if rep.left_out:
         lt = Table(box=box.SIMPLE_HEAD)
         lt.add_column("left out")

@@ -20,6 +20,7 @@ import numpy as np
 from vsmatch.camera import Camera, normalize_points
 from vsmatch.camera.exif import guess_camera
 from vsmatch.errors import InputError, as_known, one_line
+from vsmatch.evaluate.calibration import confidence_calibration
 from vsmatch.evaluate.metrics import GT_EPI_THRESHOLD, precision_recall_f1, summarize_method
 from vsmatch.evaluate.report import REPORT_VERSION
 from vsmatch.features import DEFAULT_MAX_SIZE, FeatureCache, check_max_size, match_nn
@@ -182,6 +183,9 @@ class PairEvaluator:
             raise RuntimeError(f"{method}: inlier mask has shape {inliers.shape}, expected {gt_mask.shape}")
         out["num_inliers"] = int(np.count_nonzero(inliers))
         out["precision"], out["recall"], out["f1"] = precision_recall_f1(inliers, gt_mask)
+        # The calibrated verdict and what it came from (the confidence model is fitted on these).
+        out["confidence"] = res.confidence
+        out["confidence_stats"] = res.confidence_stats
         if res.R is None or res.t is None:
             out["failure"] = "no pose"
             return out
@@ -362,6 +366,7 @@ def build_report(
         "num_pairs": len(records),
         "frontend_time_per_pair": float(np.median(front)) if front else None,
         "methods": {m: summarize_method(records, m) for m in settings.methods},
+        "calibration": {m: confidence_calibration(records, m) for m in settings.methods},
         "pairs": list(records),
     }
 

@@ -175,6 +175,9 @@ class OnnxPruner:
         self._check_signature()
         self.min_points = int(self.metadata.get("min_points", MIN_POINTS))
         self.precision, self.precision_reason = "fp32", "the ONNX graph runs in float32"
+        # The exported weights (export metadata); the confidence model's network coefficients
+        # belong to one weights file.
+        self.weights_sha256 = self.metadata.get("weights_sha256") or None
         self.output_names = [o.name for o in self.session.get_outputs()]
 
     @staticmethod

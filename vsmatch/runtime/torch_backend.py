@@ -8,6 +8,7 @@ from vsmatch.errors import VsmatchError
 from vsmatch.geometry import symmetric_epipolar_distance
 from vsmatch.model import DEFAULT_WEIGHTS, MIN_POINTS, VSFormer, load
 from vsmatch.runtime.base import PrunerOutput, checked_input, with_side
+from vsmatch.runtime.precision import weights_digest
 from vsmatch.runtime.precision import autocast_context, resolve_precision
 
 __all__ = ["TorchPruner", "scores_from_output", "tune_malloc"]
@@ -92,6 +93,8 @@ class TorchPruner:
         weights_file = None if isinstance(weights, VSFormer) else (
             DEFAULT_WEIGHTS if str(weights) == "default" else weights)
         choice = resolve_precision(precision, weights_file, self.device.type)
+        # Which weights these are: the confidence model's network coefficients belong to one file.
+        self.weights_sha256 = None if weights_file is None else weights_digest(weights_file)
         self.precision, self.precision_reason = choice.precision, choice.reason
 
     def __call__(self, xn: np.ndarray, img0: np.ndarray, img1: np.ndarray,
