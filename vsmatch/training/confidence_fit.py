@@ -26,10 +26,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from vsmatch import confidence
 from vsmatch.calibration import calibration_summary
+from vsmatch.evaluate import (EvalSettings, build_report, pose_auc, resolve_distortion, run_eval,
+                              write_report)
+from vsmatch.files import write_bytes_atomic
+from vsmatch.pairs import read_pairs
+from vsmatch.runtime import DEFAULT_WEIGHTS_FILE, weights_digest
+from vsmatch.training.build import filter_pairs
 
 # (source, side) -> (folder, include, exclude, every): the split's rules (vsmatch.training.split),
 # thinned (every k-th pair) to keep the feature computation within its CPU budget (the network
@@ -57,10 +64,6 @@ def build_tables(data: Path, out: Path, cache_dir: str | None, methods=METHODS, 
                  threads: int = 1, sides: tuple[str, ...] = ("train", "val"),
                  sources: tuple[str, ...] | None = None) -> list[Path]:
     """One eval report per (source, side, mode) under ``out``; existing ones are kept."""
-    from vsmatch.training.build import filter_pairs
-    from vsmatch.pairs import read_pairs
-    from vsmatch.evaluate import EvalSettings, build_report, resolve_distortion, run_eval, write_report
-
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for (source, side), (folder, inc, exc, every) in TABLES.items():
@@ -233,8 +236,6 @@ def referee_auc(paths: list[Path], model: confidence.ConfidenceModel, sha: str,
     """AUC@5 of ``pick[0]`` (the default) and of the referee that keeps, per pair, the one of
     ``pick`` with the higher confidence under ``model`` (what ``vsformer+ratio+poselib``
     does), per report (source, side, mode); a failed hypothesis leaves the other."""
-    from vsmatch.evaluate import pose_auc
-
     out: dict[str, Any] = {}
     for p in paths:
         rep = json.loads(Path(p).read_text(encoding="utf-8"))
@@ -309,18 +310,14 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--markdown", type=Path, default=None, help="write the tables as Markdown")
     a = ap.parse_args(argv)
     if a.cmd == "tables":
-        import cv2
-        import torch
+        import torch  # (here: the fit itself needs no torch)
 
         torch.set_num_threads(1)  # one core: the budget of the feature computation
         cv2.setNumThreads(1)
         build_tables(a.data, a.out, a.cache_dir, sides=(a.side,) if a.side else ("train", "val"),
                      sources=(a.source,) if a.source else None)
         return 0
-    from vsmatch.model import DEFAULT_WEIGHTS
-    from vsmatch.runtime import weights_digest
-
-    sha = weights_digest(DEFAULT_WEIGHTS)
+    sha = weights_digest(DEFAULT_WEIGHTS_FILE)
     rows = rows_from_reports(sorted(a.out.glob("*_*_*.json")))
     train, held = rows.where(rows.side == "train"), rows.where(rows.side == "val")
     l2n, l2a, scores = choose_l2(train, held, sha)
@@ -358,8 +355,6 @@ def main(argv: list[str] | None = None) -> int:
     if a.markdown is not None:
         a.markdown.write_text(markdown(result), encoding="utf-8")
     if a.write is not None:
-        from vsmatch.files import write_bytes_atomic
-
         write_bytes_atomic(a.write, (json.dumps(model.to_dict(), indent=1) + "\n").encode())
     return 0
 
