@@ -9,15 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from vsmatch.export import (
-    DECISIONS,
-    compare,
-    export_ready,
-    graph_outputs,
-    reductions_as_matmul,
-    tidy,
-    torch_outputs,
-)
+from vsmatch.export import compare, export_ready, reductions_as_matmul, tidy, torch_outputs
+from vsmatch.export.graph import DECISIONS, graph_outputs
 from vsmatch.geometry import eight_point_design, smallest_eigenvector_jacobi, weighted_eight_point
 
 FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "official"
