@@ -86,9 +86,13 @@ def test_missing_weights_fail_as_with_torch(tmp_path: Path) -> None:
         get_pruner("auto", weights=str(tmp_path / "none.safetensors"))
 
 
-def test_auto_gives_the_torch_pose_and_caches_its_graph(tmp_path: Path) -> None:
+def test_auto_gives_the_torch_pose_and_caches_its_graph(tmp_path: Path, monkeypatch) -> None:
+    from vsmatch import pipeline
     from vsmatch.pipeline import TwoViewEstimator
 
+    # A pruner an earlier test built is kept per process (pipeline.default_pruner), with its
+    # graph cached under that test's VSMATCH_CACHE_DIR: start from none, under this test's.
+    monkeypatch.setattr(pipeline, "_PRUNERS", {})
     args = (EXAMPLE / "image0.png", EXAMPLE / "image1.png", EXAMPLE / "K.txt")
     auto = TwoViewEstimator()  # the defaults: the default method, backend auto
     assert auto.pruner.backend == "onnx" and not auto.pruner.optimised_from_cache
