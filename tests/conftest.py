@@ -7,6 +7,7 @@ look green without testing anything.
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -63,6 +64,14 @@ def read_gt_pair(folder: Path, index: int) -> dict:
         "image0": folder / tok[0], "image1": folder / tok[1],
         "K0": v[0:9].reshape(3, 3), "K1": v[9:18].reshape(3, 3), "T": v[18:34].reshape(4, 4),
     }
+
+
+def sigint_as_at_a_terminal() -> None:
+    """``preexec_fn`` for a child that a test sends SIGINT: its SIGINT at the default action, as
+    a program started from a terminal has it. A test run started in the background by a
+    non-interactive shell (``pytest &`` in a script) has SIGINT ignored, which children
+    inherit, and Python then never raises KeyboardInterrupt."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def run_cli(*args: str, cwd: Path | None = None, timeout: float = 600) -> subprocess.CompletedProcess:

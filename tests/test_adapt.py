@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT, run_cli
+from conftest import REPO_ROOT, run_cli, sigint_as_at_a_terminal
 from vsmatch.adapt import finetune, pairs
 
 ENTRY = "strecha/entry-P10/images"
@@ -35,7 +35,8 @@ def start_cli(*args: object) -> subprocess.Popen:
     env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     return subprocess.Popen([sys.executable, "-m", "vsmatch.cli", *map(str, args)], cwd=str(REPO_ROOT),
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True,
+                            preexec_fn=sigint_as_at_a_terminal)
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from conftest import REPO_ROOT, run_cli
+from conftest import REPO_ROOT, run_cli, sigint_as_at_a_terminal
 from test_batch import kitti_folder
 from test_batch_resume import assert_same, kill_when, results, summary
 from vsmatch.batch import run_batch
@@ -196,7 +196,8 @@ def test_ctrl_c_of_the_driver_is_one_line_and_resumable(frames, cluster: Cluster
     proc = subprocess.Popen([sys.executable, "-m", "vsmatch.cli", "batch",
                              *map(str, batch_args(frames, out, cluster))], cwd=str(REPO_ROOT),
                             env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+                            text=True, start_new_session=True,
+                            preexec_fn=sigint_as_at_a_terminal)
     try:
         seconds, err = interrupt_after_first_result(proc, out / "pairs")
     finally:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT
+from conftest import REPO_ROOT, sigint_as_at_a_terminal
 from test_batch import kitti_folder
 
 RESUME_LINE = "run the same command again to resume"
@@ -26,7 +26,8 @@ def start_group(*args: object) -> subprocess.Popen:
     env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     return subprocess.Popen([sys.executable, "-m", "vsmatch.cli", *map(str, args)],
                             cwd=str(REPO_ROOT), env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=sigint_as_at_a_terminal)
 
 
 def group_members(pgid: int) -> list[int]:
