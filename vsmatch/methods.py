@@ -22,8 +22,8 @@ __all__ = ["CLASSIC_METHODS", "DEFAULT_METHOD", "LOWE_RATIO", "METHODS", "REFERE
            "parse_method"]
 
 # The method used when none is given (CLI, API, batch): the shipped weights' pruning, then
-# PoseLib's LO-RANSAC on the kept matches.  Held out (vsmatch/weights/MODEL_CARD.md) it had the
-# best AUC@5 of every method on every source; the network's E alone is not yet good enough.
+# PoseLib's LO-RANSAC on the kept matches: the best held-out mean AUC@5 of every method
+# (README, "Results"), though not on every source; the network's E alone is not good enough.
 DEFAULT_METHOD = "vsformer+poselib"
 
 CLASSIC_METHODS = robust.METHODS

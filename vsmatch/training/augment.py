@@ -1,8 +1,8 @@
 """Exact geometric augmentation of a training pair: mirror the scene, turn a camera by 180°.
 
 The real training scenes are few (two Strecha buildings, some KITTI drives, one dino, one fox)
-and the network's weights fit them more than they carry over (model card, "Why the network's
-own E fails"). These transforms make new pairs whose ground truth stays exact, because in
+and the network's weights fit them more than they carry over (docs/experiments.md, "The
+network's own E"). These transforms make new pairs whose ground truth stays exact, because in
 normalised coordinates each is a sign flip per view, ``x_k' = A_k x_k`` with
 ``A_k = diag(sx_k, sy_k, 1)``:
 
