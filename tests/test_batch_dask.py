@@ -434,7 +434,7 @@ def test_scheduler_probe_gives_up_after_its_timeout() -> None:
 def test_scheduler_probe_sees_a_kill_before_the_client_does(tmp_path: Path) -> None:
     """A comm error can reach the driver before its client notices the lost scheduler (its
     status is still "running"): the pool asks the scheduler itself, so the run ends with the
-    one-line "lost the Dask scheduler" error, not a traceback (a CI failure of 2026-12-16)."""
+    one-line "lost the Dask scheduler" error, not a traceback."""
     from vsmatch.parallel import DaskPool, DaskTarget
 
     own = Cluster(tmp_path / "cluster")
