@@ -22,7 +22,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -152,7 +151,7 @@ def finetune(train_cache: Path, val_cache: Path, out: str | Path, *, weights: st
     time into ``out`` (Trainer files; best.safetensors is the best validation step). Resumes
     from out/state.pt. A run already finished with at least ``minutes`` is not redone.
     Raises Interrupted (after saving the state) on Ctrl-C / SIGTERM."""
-    from vsmatch.training.train import TrainConfig, Trainer  # imports torch: only fine-tuning needs it
+    from vsmatch.training.train import TrainConfig, Trainer, stop_on_signals  # imports torch: only fine-tuning needs it
 
     if not minutes > 0:
         raise InputError(f"--minutes must be positive, got {minutes}")
@@ -172,44 +171,29 @@ def finetune(train_cache: Path, val_cache: Path, out: str | Path, *, weights: st
     if trainer.step == 0 and trainer.best["step"] < 0:
         trainer.validate()  # the starting weights compete too: best.safetensors at step 0
         trainer.save()
-    stop = {"flag": False}
-
-    def _on_signal(signum, frame):  # noqa: ARG001 - finish the step, save, then stop
-        stop["flag"] = True
-
-    old = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            old[sig] = signal.signal(sig, _on_signal)
-        except ValueError:  # not the main thread
-            pass
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     bar = Progress(TextColumn("[bold]fine-tune"), BarColumn(), TimeRemainingColumn(),
                    TextColumn("{task.fields[info]}"), console=console, disable=not progress)
     trainer.t_start = time.time()
     last_val = trainer.step
-    try:
-        with bar:
-            task = bar.add_task("train", total=budget, completed=min(trainer.wall_s(), budget), info="")
-            tb = _TimeBar(bar, task, trainer, budget)
-            while trainer.wall_s() < budget and trainer.step < STEP_CAP and not stop["flag"]:
-                t0 = time.time()
-                terms, skipped, n = trainer.train_step()
-                trainer.log(terms, skipped, n, 1000 * (time.time() - t0), (tb, task))
-                if trainer.step % VAL_EVERY == 0:
-                    trainer.validate()
-                    last_val = trainer.step
-                tb.best = f" | best AUC@5 {trainer.best['auc5']:.3f} at step {trainer.best['step']}"
-                if trainer.step % SAVE_EVERY == 0:
-                    trainer.save()
-            if not stop["flag"] and last_val != trainer.step:
+    with stop_on_signals() as stop, bar:  # Ctrl-C: finish the step, save, then stop
+        task = bar.add_task("train", total=budget, completed=min(trainer.wall_s(), budget), info="")
+        tb = _TimeBar(bar, task, trainer, budget)
+        while trainer.wall_s() < budget and trainer.step < STEP_CAP and not stop["flag"]:
+            t0 = time.time()
+            terms, skipped, n = trainer.train_step()
+            trainer.log(terms, skipped, n, 1000 * (time.time() - t0), (tb, task))
+            if trainer.step % VAL_EVERY == 0:
                 trainer.validate()
-            trainer.save()
-            bar.update(task, completed=min(trainer.wall_s(), budget))
-    finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
+                last_val = trainer.step
+            tb.best = f" | best AUC@5 {trainer.best['auc5']:.3f} at step {trainer.best['step']}"
+            if trainer.step % SAVE_EVERY == 0:
+                trainer.save()
+        if not stop["flag"] and last_val != trainer.step:
+            trainer.validate()
+        trainer.save()
+        bar.update(task, completed=min(trainer.wall_s(), budget))
     if stop["flag"]:
         raise Interrupted(f"fine-tuning stopped at step {trainer.step} (state saved in {out}); "
                           "rerun the same command to continue")

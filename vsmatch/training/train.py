@@ -32,6 +32,7 @@ step), ``val.csv``.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -42,6 +43,7 @@ import signal
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -62,7 +64,7 @@ from vsmatch.training.loss import LossConfig, MatchLoss
 from vsmatch.training.validation import pose_from_kept, solved_pose_error, validate, validation_errors
 
 #: The loop, and what it re-exports from its parts (batches, checkpoints, validation).
-__all__ = ["TrainConfig", "Trainer", "VIRTUAL_POINTS", "open_source", "DataStream", "collate", "train", "validate",
+__all__ = ["TrainConfig", "Trainer", "stop_on_signals", "VIRTUAL_POINTS", "open_source", "DataStream", "collate", "train", "validate",
            "save_weights", "save_snapshot", "validation_errors", "pose_from_kept", "solved_pose_error",
            "load_state", "parameter_digest", "scheduled_lr"]
 
@@ -134,6 +136,29 @@ def scheduled_lr(base: float, step: int, steps: int, schedule: str) -> float:
 
 
 # ----------------------------------------------------------------------------- the loop
+
+
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[dict[str, bool]]:
+    """Inside, SIGINT and SIGTERM set ``stop["flag"]`` instead of raising, so a training loop
+    can finish its step and save before it stops; the previous handlers come back after.
+    Outside the main thread (a test runner's thread) signals cannot be caught: nothing set."""
+    stop = {"flag": False}
+
+    def _on_signal(signum, frame):  # noqa: ARG001
+        stop["flag"] = True
+
+    old = {}
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        try:
+            old[sig] = signal.signal(sig, _on_signal)
+        except ValueError:
+            pass
+    try:
+        yield stop
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
 
 
 def _dist_info() -> tuple[int, int, int]:
@@ -426,18 +451,11 @@ class Trainer:
 
     def run(self) -> dict[str, Any]:
         """Train to ``cfg.steps`` (or a signal / ``max_minutes``: state saved either way)."""
+        with stop_on_signals() as stop:
+            return self._run(stop)
+
+    def _run(self, stop: dict[str, bool]) -> dict[str, Any]:
         cfg = self.cfg
-        stop = {"flag": False}
-
-        def _on_signal(signum, frame):  # noqa: ARG001 - finish the step, save, exit cleanly
-            stop["flag"] = True
-
-        old_handlers = {}
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            try:
-                old_handlers[sig] = signal.signal(sig, _on_signal)
-            except ValueError:  # not the main thread (e.g. a test runner thread)
-                pass
         self.t_start = time.time()
         deadline = self.t_start + 60 * cfg.max_minutes if cfg.max_minutes else None
         progress = None
@@ -467,8 +485,6 @@ class Trainer:
         finally:
             if progress is not None:
                 progress[0].stop()
-            for sig, h in old_handlers.items():
-                signal.signal(sig, h)
         return self.summary()
 
     def summary(self) -> dict[str, Any]:
