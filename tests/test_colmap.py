@@ -183,6 +183,27 @@ def test_database_holds_vsmatch_keypoints_matches_and_geometries(small_model):
         db.close()
 
 
+def test_guided_matching_and_mapper_report_progress(small_model, tmp_path):
+    """The stages without a bar of their own call progress(label, done, total): guided
+    matching per image and per pair, the mapper per registered image, each ending complete."""
+    out = small_model["out"]
+    calls = []
+    export = colmap.densify(colmap.read_batch_output(out / "batch"), small_model["images"],
+                            out / "batch" / "sfm_features", progress=lambda *a: calls.append(a))
+    n_img, n_pairs = len(export.images), len(export.pairs)
+    sift = [c for c in calls if c[0] == f"SIFT-{colmap.SFM_FEATURES}"]
+    guided = [c for c in calls if c[0] == "guided matching"]
+    assert sift[0] == (sift[0][0], 0, n_img) and sift[-1] == (sift[0][0], n_img, n_img)
+    assert guided[-1] == ("guided matching", n_pairs, n_pairs)
+    assert [c[1] for c in guided] == sorted(c[1] for c in guided)
+    db = colmap.write_database(export, tmp_path / "db.db")
+    mapping = []
+    models = colmap.run_mapper(db.path, small_model["images"], tmp_path / "sparse",
+                               progress=lambda *a: mapping.append(a), num_images=n_img)
+    assert mapping[0] == ("mapping", 0, n_img)
+    assert mapping[-1] == ("mapping", len(models[0].registered), n_img) == ("mapping", n_img, n_img)
+
+
 def test_keypoints_are_per_image_across_pairs(small_model):
     """batch describes each image once: an image's keypoints are identical in all its pairs."""
     seen: dict[str, np.ndarray] = {}

@@ -67,8 +67,9 @@ CORE = ("vsmatch.calibration", "vsmatch.camera", "vsmatch.confidence", "vsmatch.
         "vsmatch.robust", "vsmatch.runtime", "vsmatch.side", "vsmatch.threads")
 APPLICATIONS = ("vsmatch.adapt", "vsmatch.batch", "vsmatch.colmap", "vsmatch.evaluate", "vsmatch.export",
                 "vsmatch.viz")
-#: The worker pools batch and eval share: an application module every application may use.
-SHARED_APPLICATION = ("vsmatch.parallel",)
+#: The worker pools batch and eval share and the stage progress bars: application modules every
+#: application may use.
+SHARED_APPLICATION = ("vsmatch.parallel", "vsmatch.progress")
 CLI = ("vsmatch.cli",)
 TRAINING = ("vsmatch.training",)
 #: The commands that train (train, dataset, adapt) are the only modules outside vsmatch.training

@@ -20,6 +20,7 @@ from typing import Any
 from vsmatch.errors import InputError, Interrupted
 from vsmatch.features import DEFAULT_MAX_SIZE
 from vsmatch.files import write_bytes_atomic
+from vsmatch.progress import label_progress
 
 from . import finetune, pairs, reconstruct, report
 
@@ -100,22 +101,6 @@ class _Stages:
         _write_json(self.path, {"wall_s": self.wall, "cpu_s": self.cpu})
 
 
-def _label_progress(enabled: bool, console):
-    """A rich bar for callbacks ``(label, done, total)``, and the callback."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TimeRemainingColumn(), console=console, disable=not enabled)
-    tasks: dict[str, Any] = {}
-
-    def cb(label: str, i: int, n: int) -> None:
-        if label not in tasks:
-            tasks[label] = bar.add_task(label, total=n)
-        bar.update(tasks[label], completed=i, total=n)
-
-    return bar, cb
-
-
 def adapt(photos: str | Path, out: str | Path, settings: AdaptSettings | None = None, *,
           progress: bool = False, console=None) -> dict[str, Any]:
     """Run (or resume) every stage; returns the report (DIR/report.json)."""
@@ -161,7 +146,7 @@ def _adapt(photos: Path, out: Path, s: AdaptSettings, progress: bool, console) -
     done_pairs = _read_json(pairs_dir / "done.json")
     with st.run("pairs", done=done_pairs is not None):
         if done_pairs is None:
-            bar, cb = _label_progress(progress, console)
+            bar, cb = label_progress(progress, console)
             with bar:
                 res = pairs.make_pairs(rec_dir / "sparse" / "0", photos, pairs_dir, holdout=s.holdout,
                                        seed=s.seed, max_size=s.max_size, feature_cache=features,
@@ -175,7 +160,7 @@ def _adapt(photos: Path, out: Path, s: AdaptSettings, progress: bool, console) -
     if n_synth:
         rendered = all(p.is_file() for _, _, p in finetune.replay_paths(n_synth, out / "replay"))
         with st.run("replay set", done=rendered):
-            bar, cb = _label_progress(progress, console)
+            bar, cb = label_progress(progress, console)
             with bar:
                 replay_files += finetune.synthetic_replay(n_synth, out / "replay", s.workers, cb)
 

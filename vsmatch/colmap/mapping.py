@@ -13,6 +13,7 @@ from typing import Any
 from vsmatch.colmap.batch_output import natural_order, remove_stale
 from vsmatch.colmap.matching import MIN_NUM_INLIERS
 from vsmatch.errors import InputError
+from vsmatch.progress import LabelCallback
 
 MAPPERS = ("incremental", "global")
 
@@ -60,16 +61,33 @@ def _quiet_colmap() -> None:
     pycolmap.logging.minloglevel = 3
 
 
+def _mapper_callbacks(progress: LabelCallback | None, total: int) -> dict[str, Any]:
+    """pycolmap's argument-less mapper callbacks as ``progress("mapping", n, total)`` calls."""
+    if progress is None:
+        return {}
+    seen = [0]
+
+    def add(k: int) -> None:
+        seen[0] = min(total, seen[0] + k) if total else seen[0] + k
+        progress("mapping", seen[0], max(total, seen[0]))
+
+    progress("mapping", 0, total)
+    return {"initial_image_pair_callback": lambda: add(2), "next_image_callback": lambda: add(1)}
+
+
 def run_mapper(db_path: str | Path, image_dir: str | Path, sparse_dir: str | Path, *,
                mapper: str = "incremental", refine_intrinsics: bool = False,
                min_inliers: int = MIN_NUM_INLIERS, num_threads: int = 1, seed: int = 0,
-               verbose: bool = False) -> list[ModelStats]:
+               verbose: bool = False, progress: LabelCallback | None = None,
+               num_images: int = 0) -> list[ModelStats]:
     """pycolmap's mapper on ``db_path`` -> ``sparse_dir/N/`` (binary), largest model first.
 
     The models are made in a temporary folder next to ``sparse_dir`` and renamed over it,
     so a killed run leaves the previous models (or none), never half of them.
     refine_intrinsics=False keeps known intrinsics fixed in bundle adjustment. Pairs with
     fewer than ``min_inliers`` inlier matches are left out of the mapper's view graph.
+    ``progress("mapping", registered, num_images)``: the incremental mapper calls back on its
+    initial pair and on every image it registers (a later model starts counting from there).
     """
     import pycolmap
 
@@ -91,7 +109,8 @@ def run_mapper(db_path: str | Path, image_dir: str | Path, sparse_dir: str | Pat
             opts.num_threads = num_threads
             opts.random_seed = seed
             opts.extract_colors = True
-            recs = pycolmap.incremental_mapping(str(db_path), str(image_dir), str(tmp), opts)
+            recs = pycolmap.incremental_mapping(str(db_path), str(image_dir), str(tmp), opts,
+                                                **_mapper_callbacks(progress, num_images))
         else:
             opts = pycolmap.GlobalPipelineOptions()
             opts.min_num_matches = min_inliers

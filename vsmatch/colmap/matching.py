@@ -12,6 +12,7 @@ from vsmatch.errors import InputError
 from vsmatch.features import DEFAULT_MAX_SIZE, FeatureCache, match_nn
 from vsmatch.geometry import sampson_sq
 from vsmatch.pipeline import LOWE_RATIO
+from vsmatch.progress import LabelCallback
 
 # Pairs with fewer inliers stay out of the mapper's view graph (its min_num_matches; COLMAP's
 # default is 15). vsmatch gives a confident pose even to pairs that see different but alike
@@ -56,7 +57,8 @@ def _own_inliers_in(p: ExportPair, index0: np.ndarray, index1: np.ndarray) -> np
 
 def densify(export: BatchExport, image_root: str | Path, cache_dir: str | Path, *,
             num_features: int = SFM_FEATURES, max_size: int | None = None,
-            threshold: float = 1.0, min_inliers: int = MIN_NUM_INLIERS) -> BatchExport:
+            threshold: float = 1.0, min_inliers: int = MIN_NUM_INLIERS,
+            progress: LabelCallback | None = None) -> BatchExport:
     """``export`` with ``num_features`` SIFT keypoints per image (cached in ``cache_dir``) and,
     for every pair with ``min_inliers``+ inliers, the guided matches of those keypoints
     under the pair's E as its inliers (its pose unchanged). Where the ratio test leaves fewer
@@ -65,14 +67,17 @@ def densify(export: BatchExport, image_root: str | Path, cache_dir: str | Path, 
     among its 8000; a keypoint not found there drops its match), one to one: a pair the batch
     verified never reaches the mapper with fewer matches. Pairs with fewer inliers keep their
     pose but get no matches (the mapper would not use them; matching them would cost as much
-    as the others)."""
+    as the others). ``progress(label, done, total)`` is called per image ("SIFT-N") and per
+    pair ("guided matching")."""
     root = Path(image_root)
+    tell = progress or (lambda label, i, n: None)
     cache = FeatureCache(cache_dir, num_features=num_features, max_items=64,
                          max_size=DEFAULT_MAX_SIZE if max_size is None else max_size)
     feats = {}
     images: dict[str, ExportImage] = {}
     dense_index: dict[str, np.ndarray] = {}  # batch keypoint -> dense keypoint (-1: none)
-    for name, im in export.images.items():
+    tell(f"SIFT-{num_features}", 0, len(export.images))
+    for k, (name, im) in enumerate(export.images.items()):
         f = cache.get(root / name)
         if tuple(f.image_size) != tuple(im.size):
             raise InputError(f"{root / name} is {f.image_size[0]}x{f.image_size[1]} now, the "
@@ -82,8 +87,11 @@ def densify(export: BatchExport, image_root: str | Path, cache_dir: str | Path, 
         where = {xy: i for i, xy in enumerate(map(tuple, f.features.keypoints.tolist()))}
         dense_index[name] = np.array([where.get(xy, -1) for xy in map(tuple, im.keypoints.tolist())],
                                      np.int64).reshape(-1)
+        tell(f"SIFT-{num_features}", k + 1, len(export.images))
     pairs = []
-    for p in export.pairs:
+    tell("guided matching", 0, len(export.pairs))
+    for k, p in enumerate(export.pairs):
+        tell("guided matching", k, len(export.pairs))
         if p.num_inliers < min_inliers:
             pairs.append(ExportPair(p.name0, p.name1, np.zeros((0, 2), np.int64),
                                     np.zeros(0, bool), p.E, p.R, p.t, p.confidence))
@@ -97,5 +105,6 @@ def densify(export: BatchExport, image_root: str | Path, cache_dir: str | Path, 
             m = _own_inliers_in(p, dense_index[p.name0], dense_index[p.name1])
             inl = np.ones(len(m), bool)
         pairs.append(ExportPair(p.name0, p.name1, m, inl, p.E, p.R, p.t, p.confidence))
+    tell("guided matching", len(export.pairs), len(export.pairs))
     return BatchExport(images, pairs, dict(export.left_out), export.image_root,
                        self_calibrated=export.self_calibrated)

@@ -16,6 +16,7 @@ from vsmatch.colmap.matching import MIN_NUM_INLIERS, SFM_FEATURES, densify
 from vsmatch.colmap.model import camera_table_from_model
 from vsmatch.errors import EstimationError, InputError
 from vsmatch.files import write_bytes_atomic
+from vsmatch.progress import label_progress
 
 
 @dataclass
@@ -122,22 +123,24 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
         if n not in export.images and n not in export.left_out:
             export.left_out[n] = "in no pair"
     timings["database"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    if sfm_features:
-        run = run_settings(out / "batch")  # the settings the batch ran with, as batch --colmap
-        export = densify(export, images, out / "batch" / "sfm_features", num_features=sfm_features,
-                         max_size=run.get("max_size"), threshold=float(run.get("threshold", 1.0)),
-                         min_inliers=min_inliers)
-    timings["guided matching"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    db = write_database(export, out / "database.db", calibrated=not intrinsics_estimated,
-                        min_inliers=min_inliers, min_confidence=min_confidence)
-    timings["database"] += time.perf_counter() - t0
-    t0 = time.perf_counter()
-    models = run_mapper(db.path, images, out / "sparse", mapper=mapper,
-                        refine_intrinsics=intrinsics_estimated, min_inliers=min_inliers,
-                        num_threads=workers)
-    timings["mapping"] = time.perf_counter() - t0
+    bar, tell = label_progress(progress, console)
+    with bar:
+        t0 = time.perf_counter()
+        if sfm_features:
+            run = run_settings(out / "batch")  # the settings the batch ran with, as batch --colmap
+            export = densify(export, images, out / "batch" / "sfm_features", num_features=sfm_features,
+                             max_size=run.get("max_size"), threshold=float(run.get("threshold", 1.0)),
+                             min_inliers=min_inliers, progress=tell)
+        timings["guided matching"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        db = write_database(export, out / "database.db", calibrated=not intrinsics_estimated,
+                            min_inliers=min_inliers, min_confidence=min_confidence)
+        timings["database"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        models = run_mapper(db.path, images, out / "sparse", mapper=mapper,
+                            refine_intrinsics=intrinsics_estimated, min_inliers=min_inliers,
+                            num_threads=workers, progress=tell, num_images=len(export.images))
+        timings["mapping"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_all
     left = dict(export.left_out)
     registered = set(models[0].registered) if models else set()
