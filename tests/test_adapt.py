@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT, run_cli, sigint_as_at_a_terminal
-from vsmatch.adapt import finetune, pairs
+from vsmatch.adapt import finetune, pairs, report
 
 ENTRY = "strecha/entry-P10/images"
 K_LINE = "1379.74 1382.08 760.095 503.155\n"  # entry-P10's K at 1536 x 1024 (cameras.txt)
@@ -165,6 +165,23 @@ def test_report_has_every_figure(adapted):
         assert d["lo"] <= d["diff"] <= d["hi"]
     md = (out / "report.md").read_text()
     assert "AUC@5" in md and "registered" in md
+    assert ev["verdict"] == report.verdict(ev) and f"Verdict: {ev['verdict']['verdict']}" in md
+    if ev["verdict"]["verdict"] != "better":  # said on the console too
+        assert f"warning: {ev['verdict']['says']}" in adapted["second"].stderr
+
+
+def _evaluation(n, start, adapted, lo, diff, hi):
+    a = {"vsformer+poselib (start weights)": {"auc5": start},
+         "vsformer+poselib (adapted weights)": {"auc5": adapted}}
+    return {"num_pairs": n, "auc": a, "paired": {"adapted - start": {"auc5": {"lo": lo, "diff": diff, "hi": hi}}}}
+
+
+def test_verdict_reads_the_interval_and_the_count():
+    assert report.verdict(_evaluation(3, 0.9, 0.95, 0.01, 0.05, 0.1))["verdict"] == "too few pairs"
+    assert report.verdict(_evaluation(40, 0.8, 0.85, 0.01, 0.05, 0.1))["verdict"] == "better"
+    v = report.verdict(_evaluation(40, 0.8, 0.78, -0.05, -0.02, 0.01))
+    assert v["verdict"] == "not better" and "keep the start weights" in v["says"] and "78.0 against 80.0" in v["says"]
+    assert report.verdict(_evaluation(40, 0.8, 0.82, -0.01, 0.02, 0.05))["verdict"] == "unclear"
 
 
 def test_ctrl_c_saves_the_training_state_and_a_rerun_continues(adapted):

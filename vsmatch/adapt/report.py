@@ -66,7 +66,36 @@ def compare(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
                       (f"adapted - {BASELINE}", pair_errors(before, BASELINE))):
         diffs[name] = {f"auc{t}": paired_auc_difference({"val": ref}, new, threshold=float(t))
                        for t in (5, 10, 20)}
-    return {"num_pairs": after["num_pairs"], "auc": methods, "paired": diffs}
+    ev = {"num_pairs": after["num_pairs"], "auc": methods, "paired": diffs}
+    ev["verdict"] = verdict(ev)
+    return ev
+
+
+# Below this many held-out pairs a paired interval says nothing: the verdict says so instead.
+MIN_PAIRS_TO_TELL = 10
+
+
+def verdict(evaluation: dict[str, Any]) -> dict[str, str]:
+    """What the held-out pairs say of the adapted weights against the start weights (AUC@5):
+    ``better`` (the paired interval above zero), ``not better`` (no gain), ``unclear`` (a gain
+    the interval does not confirm) or ``too few pairs``; with one sentence for the user."""
+    n = int(evaluation["num_pairs"])
+    d = evaluation["paired"]["adapted - start"]["auc5"]
+    a = evaluation["auc"]
+    new, old = (100 * a[f"{DEFAULT_METHOD} ({w} weights)"]["auc5"] for w in ("adapted", "start"))
+    figures = f"AUC@5 {new:.1f} against {old:.1f} on {n} held-out pairs"
+    if n < MIN_PAIRS_TO_TELL:
+        return {"verdict": "too few pairs",
+                "says": f"{figures}: too few to tell whether the adapted weights are better; "
+                        "test them on pairs of your own, or adapt on more photos (docs/adapt.md)"}
+    if d["lo"] > 0:
+        return {"verdict": "better", "says": f"{figures}: the adapted weights are better "
+                                             f"({100 * d['diff']:+.1f} [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}])"}
+    if d["diff"] <= 0:
+        return {"verdict": "not better", "says": f"{figures}: the adapted weights are not better; "
+                                                 "keep the start weights"}
+    return {"verdict": "unclear", "says": f"{figures}: a gain the interval does not confirm "
+                                          f"({100 * d['diff']:+.1f} [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}])"}
 
 
 def render_markdown(doc: dict[str, Any]) -> str:
@@ -97,7 +126,8 @@ def render_markdown(doc: dict[str, Any]) -> str:
                 f"@{k[3:]} {100 * v['diff']:+.1f} [{100 * v['lo']:+.1f}, {100 * v['hi']:+.1f}]"
                 for k, v in d.items()))
         lines += ["", "The pseudo ground truth is the reconstruction's; the same held-out pairs "
-                  "chose the best step, so the adapted figure is slightly optimistic."]
+                  "chose the best step, so the adapted figure is slightly optimistic.", "",
+                  f"**Verdict: {ev['verdict']['verdict']}.** {ev['verdict']['says']}."]
     return "\n".join(lines) + "\n"
 
 

@@ -54,4 +54,7 @@ def adapt(photos: Path, out_dir: Path, k_file: Path | None, weights: str, minute
                 console=Console(stderr=True, quiet=quiet))
     if not quiet:
         Console().print((out_dir / "report.md").read_text(encoding="utf-8"))
+    v = doc["evaluation"]["verdict"]
+    if v["verdict"] != "better":
+        click.echo(f"warning: {v['says']}", err=True)
     click.echo(f"weights in {doc['weights']}, report in {out_dir / 'report.md'}")

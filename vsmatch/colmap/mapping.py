@@ -87,7 +87,8 @@ def run_mapper(db_path: str | Path, image_dir: str | Path, sparse_dir: str | Pat
     refine_intrinsics=False keeps known intrinsics fixed in bundle adjustment. Pairs with
     fewer than ``min_inliers`` inlier matches are left out of the mapper's view graph.
     ``progress("mapping", registered, num_images)``: the incremental mapper calls back on its
-    initial pair and on every image it registers (a later model starts counting from there).
+    initial pair and on every image it registers (counting the models it throws away too); the
+    last call gives the images the kept models register.
     """
     import pycolmap
 
@@ -135,6 +136,8 @@ def run_mapper(db_path: str | Path, image_dir: str | Path, sparse_dir: str | Pat
             d.mkdir()
             rec.write_binary(str(d))
             stats.append(model_stats(k, sparse_dir / str(k), rec))
+        if progress is not None:  # the callbacks also count models the mapper threw away
+            progress("mapping", len({n for m in stats for n in m.registered}), num_images)
         old = parent / f".{sparse_dir.name}.tmp-old"
         if sparse_dir.exists():
             os.replace(sparse_dir, old)
