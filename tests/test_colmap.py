@@ -204,6 +204,46 @@ def test_guided_matching_and_mapper_report_progress(small_model, tmp_path):
     assert mapping[-1] == ("mapping", len(models[0].registered), n_img) == ("mapping", n_img, n_img)
 
 
+def test_ctrl_c_cancels_the_mapper_at_once():
+    """The mapper runs in a thread: Ctrl-C in the caller cancels it and goes on up, without
+    waiting for the work to end."""
+    import _thread
+    import threading
+
+    from vsmatch.colmap.mapping import _interruptible
+
+    stop = threading.Event()
+    cancelled = []
+
+    def cancel():
+        cancelled.append(time.monotonic())
+        stop.set()
+
+    threading.Timer(0.2, _thread.interrupt_main).start()
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        _interruptible(lambda: stop.wait(60) and "cancelled", cancel)
+    assert cancelled and time.monotonic() - t0 < 5
+    assert _interruptible(lambda: 42, cancel) == 42
+    with pytest.raises(ZeroDivisionError):  # the work's own errors reach the caller
+        _interruptible(lambda: 1 / 0, cancel)
+
+
+def test_cancelled_mapper_stops(small_model, tmp_path):
+    """pycolmap's mapper honours the cancellation token run_mapper gives it."""
+    import pycolmap
+
+    out = small_model["out"]
+    export = colmap.densify(colmap.read_batch_output(out / "batch"), small_model["images"],
+                            out / "batch" / "sfm_features")
+    db = colmap.write_database(export, tmp_path / "db.db")
+    token = pycolmap.CancellationToken()
+    token.cancel()
+    with pytest.raises(InterruptedError):
+        pycolmap.incremental_mapping(str(db.path), str(small_model["images"]), str(tmp_path),
+                                     pycolmap.IncrementalPipelineOptions(), cancellation_token=token)
+
+
 def test_keypoints_are_per_image_across_pairs(small_model):
     """batch describes each image once: an image's keypoints are identical in all its pairs."""
     seen: dict[str, np.ndarray] = {}

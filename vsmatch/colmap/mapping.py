@@ -6,6 +6,8 @@ import math
 import os
 import shutil
 import tempfile
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -75,6 +77,32 @@ def _mapper_callbacks(progress: LabelCallback | None, total: int) -> dict[str, A
     return {"initial_image_pair_callback": lambda: add(2), "next_image_callback": lambda: add(1)}
 
 
+def _interruptible(work: Callable[[], Any], cancel: Callable[[], None]) -> Any:
+    """``work()`` in a thread, so that Ctrl-C reaches this one at once: the mapper is C++ and
+    would only let Python see the signal when it returns (minutes on a large folder). On
+    Ctrl-C ``cancel()`` stops it within milliseconds and KeyboardInterrupt goes on up."""
+    out: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            out["value"] = work()
+        except BaseException as exc:  # noqa: BLE001 - handed to the calling thread
+            out["error"] = exc
+
+    th = threading.Thread(target=run, name="colmap-mapper", daemon=True)
+    th.start()
+    try:
+        while th.is_alive():
+            th.join(0.1)
+    except KeyboardInterrupt:
+        cancel()
+        th.join()
+        raise
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
+
+
 def run_mapper(db_path: str | Path, image_dir: str | Path, sparse_dir: str | Path, *,
                mapper: str = "incremental", refine_intrinsics: bool = False,
                min_inliers: int = MIN_NUM_INLIERS, num_threads: int = 1, seed: int = 0,
@@ -110,8 +138,10 @@ def run_mapper(db_path: str | Path, image_dir: str | Path, sparse_dir: str | Pat
             opts.num_threads = num_threads
             opts.random_seed = seed
             opts.extract_colors = True
-            recs = pycolmap.incremental_mapping(str(db_path), str(image_dir), str(tmp), opts,
-                                                **_mapper_callbacks(progress, num_images))
+            token = pycolmap.CancellationToken()
+            recs = _interruptible(lambda: pycolmap.incremental_mapping(
+                str(db_path), str(image_dir), str(tmp), opts, cancellation_token=token,
+                **_mapper_callbacks(progress, num_images)), token.cancel)
         else:
             opts = pycolmap.GlobalPipelineOptions()
             opts.min_num_matches = min_inliers
