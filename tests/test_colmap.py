@@ -219,10 +219,16 @@ def test_ctrl_c_cancels_the_mapper_at_once():
         cancelled.append(time.monotonic())
         stop.set()
 
-    threading.Timer(0.2, _thread.interrupt_main).start()
-    t0 = time.monotonic()
-    with pytest.raises(KeyboardInterrupt):
-        _interruptible(lambda: stop.wait(60) and "cancelled", cancel)
+    # Ctrl-C as at a terminal: a suite started in the background has SIGINT ignored, and
+    # interrupt_main() acts as the signal would.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        threading.Timer(0.2, _thread.interrupt_main).start()
+        t0 = time.monotonic()
+        with pytest.raises(KeyboardInterrupt):
+            _interruptible(lambda: stop.wait(60) and "cancelled", cancel)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert cancelled and time.monotonic() - t0 < 5
     assert _interruptible(lambda: 42, cancel) == 42
     with pytest.raises(ZeroDivisionError):  # the work's own errors reach the caller
