@@ -166,8 +166,8 @@ def test_report_has_every_figure(adapted):
     md = (out / "report.md").read_text()
     assert "AUC@5" in md and "registered" in md
     assert ev["verdict"] == report.verdict(ev) and f"Verdict: {ev['verdict']['verdict']}" in md
-    if ev["verdict"]["verdict"] != "better":  # said on the console too
-        assert f"warning: {ev['verdict']['says']}" in adapted["second"].stderr
+    warned = f"warning: {ev['verdict']['says']}" in adapted["second"].stderr
+    assert warned == (ev["verdict"]["verdict"] != "better")  # on the console unless better
 
 
 def _evaluation(n, start, adapted, lo, diff, hi):

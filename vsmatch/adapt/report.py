@@ -84,18 +84,17 @@ def verdict(evaluation: dict[str, Any]) -> dict[str, str]:
     a = evaluation["auc"]
     new, old = (100 * a[f"{DEFAULT_METHOD} ({w} weights)"]["auc5"] for w in ("adapted", "start"))
     figures = f"AUC@5 {new:.1f} against {old:.1f} on {n} held-out pairs"
+    interval = f"({100 * d['diff']:+.1f} [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}])"
     if n < MIN_PAIRS_TO_TELL:
-        return {"verdict": "too few pairs",
-                "says": f"{figures}: too few to tell whether the adapted weights are better; "
-                        "test them on pairs of your own, or adapt on more photos (docs/adapt.md)"}
-    if d["lo"] > 0:
-        return {"verdict": "better", "says": f"{figures}: the adapted weights are better "
-                                             f"({100 * d['diff']:+.1f} [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}])"}
-    if d["diff"] <= 0:
-        return {"verdict": "not better", "says": f"{figures}: the adapted weights are not better; "
-                                                 "keep the start weights"}
-    return {"verdict": "unclear", "says": f"{figures}: a gain the interval does not confirm "
-                                          f"({100 * d['diff']:+.1f} [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}])"}
+        word, says = "too few pairs", ("too few to tell whether the adapted weights are better; test "
+                                       "them on pairs of your own, or adapt on more photos (docs/adapt.md)")
+    elif d["lo"] > 0:
+        word, says = "better", f"the adapted weights are better {interval}"
+    elif d["diff"] <= 0:
+        word, says = "not better", "the adapted weights are not better; keep the start weights"
+    else:
+        word, says = "unclear", f"a gain the interval does not confirm {interval}"
+    return {"verdict": word, "says": f"{figures}: {says}"}
 
 
 def render_markdown(doc: dict[str, Any]) -> str:

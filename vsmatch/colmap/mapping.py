@@ -69,9 +69,9 @@ def _mapper_callbacks(progress: LabelCallback | None, total: int) -> dict[str, A
         return {}
     seen = [0]
 
-    def add(k: int) -> None:
+    def add(k: int) -> None:  # capped: a model the mapper throws away counted its images too
         seen[0] = min(total, seen[0] + k) if total else seen[0] + k
-        progress("mapping", seen[0], max(total, seen[0]))
+        progress("mapping", seen[0], total or seen[0])
 
     progress("mapping", 0, total)
     return {"initial_image_pair_callback": lambda: add(2), "next_image_callback": lambda: add(1)}

@@ -89,7 +89,6 @@ def densify(export: BatchExport, image_root: str | Path, cache_dir: str | Path, 
                                      np.int64).reshape(-1)
         tell(f"SIFT-{num_features}", k + 1, len(export.images))
     pairs = []
-    tell("guided matching", 0, len(export.pairs))
     for k, p in enumerate(export.pairs):
         tell("guided matching", k, len(export.pairs))
         if p.num_inliers < min_inliers:
