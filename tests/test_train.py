@@ -83,6 +83,37 @@ def test_resume_is_exact(tiny_cache, tmp_path):
     assert torch.equal(a["rng"]["torch"], b["rng"]["torch"])
 
 
+def test_ema_writes_the_moving_average_and_resumes_exactly(tiny_cache, tmp_path):
+    """ema > 0: last.safetensors holds the average of the weights of every step (decay d per
+    step, starting from the first weights), not the raw weights, and 2 + 2 steps == 4."""
+    from vsmatch.model import load
+
+    d = 0.5
+    train(_cfg(tiny_cache, tmp_path / "raw1", steps=1, lr=1e-3))
+    train(_cfg(tiny_cache, tmp_path / "raw2", steps=2, lr=1e-3))
+    train(_cfg(tiny_cache, tmp_path / "ema", steps=2, lr=1e-3, ema=d))
+    start = _cfg(tiny_cache, tmp_path / "s", steps=0)
+    from vsmatch.training.train import Trainer
+
+    w0 = Trainer(start).net.state_dict()
+    w1 = load_state(tmp_path / "raw1" / "state.pt")["model"]
+    w2 = load_state(tmp_path / "raw2" / "state.pt")["model"]
+    avg = load(tmp_path / "ema" / "last.safetensors").state_dict()
+    raw = load_state(tmp_path / "ema" / "state.pt")["model"]
+    name = next(k for k, v in w0.items() if v.is_floating_point() and not torch.equal(w1[k], w2[k]))
+    want = d * (d * w0[name] + (1 - d) * w1[name]) + (1 - d) * w2[name]
+    assert torch.allclose(avg[name], want, atol=1e-6)
+    assert torch.equal(raw[name], w2[name]) and not torch.allclose(avg[name], raw[name])
+    # resume carries the average on
+    train(_cfg(tiny_cache, tmp_path / "a", steps=4, ema=d))
+    train(_cfg(tiny_cache, tmp_path / "b", steps=2, ema=d))
+    train(_cfg(tiny_cache, tmp_path / "b", steps=4, ema=d), resume=True)
+    a, b = (load(tmp_path / x / "last.safetensors").state_dict() for x in "ab")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(InputError, match="ema"):
+        train(_cfg(tiny_cache, tmp_path / "bad", ema=1.0))
+
+
 def test_data_stream_order_and_collate():
     class Fake:
         def __init__(self, sizes):

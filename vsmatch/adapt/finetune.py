@@ -39,6 +39,8 @@ SYNTH_MIX = (("hard", 0.75), ("object", 0.25))
 SYNTH_SEED = 0
 BATCH = 4
 NUM_POINTS = 1000
+# Decay of the weights' moving average per step (``vsmatch train --ema``); 0: the raw weights.
+EMA = 0.0
 VAL_EVERY = 25
 SAVE_EVERY = 10
 STEP_CAP = 100_000
@@ -146,7 +148,7 @@ def finished(out: str | Path) -> dict[str, Any] | None:
 
 def finetune(train_cache: Path, val_cache: Path, out: str | Path, *, weights: str, minutes: float,
              replay: list[Path], threads: int | None = None, progress: bool = False,
-             console=None, seed: int = 0) -> dict[str, Any]:
+             console=None, seed: int = 0, ema: float = EMA) -> dict[str, Any]:
     """Fine-tune ``weights`` on ``train_cache`` (+ ``replay`` caches) for ``minutes`` of wall
     time into ``out`` (Trainer files; best.safetensors is the best validation step). Resumes
     from out/state.pt. A run already finished with at least ``minutes`` is not redone.
@@ -164,7 +166,7 @@ def finetune(train_cache: Path, val_cache: Path, out: str | Path, *, weights: st
     cfg = TrainConfig(data=specs, val=[str(val_cache)], out=str(out), steps=STEP_CAP, batch=BATCH,
                       num_points=NUM_POINTS, essential_warmup=0, val_every=VAL_EVERY, val_pairs=0,
                       save_every=SAVE_EVERY, seed=seed, threads=threads, init=weights,
-                      select="kept_poselib")
+                      select="kept_poselib", ema=ema)
     trainer = Trainer(cfg, console)
     trainer.restore(resume=(out / "state.pt").is_file())
     (out / DONE).unlink(missing_ok=True)
@@ -201,7 +203,8 @@ def finetune(train_cache: Path, val_cache: Path, out: str | Path, *, weights: st
                "best_val_auc5": trainer.best["auc5"], "wall_s": trainer.wall_s(),
                "minutes": minutes, "data": specs, "pairs_per_epoch": len(trainer.stream),
                "batch": BATCH, "num_points": NUM_POINTS, "lr": trainer.lr,
-               "side_inputs": list(trainer.side_inputs), "skipped_steps": trainer.skipped_total}
+               "side_inputs": list(trainer.side_inputs), "skipped_steps": trainer.skipped_total,
+               "ema": ema}
     write_bytes_atomic(out / DONE, (json.dumps(summary, indent=1) + "\n").encode())
     return summary
 

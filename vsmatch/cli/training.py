@@ -116,6 +116,9 @@ def dataset_build_shared(data_root: Path, out_dir: Path, cache_dir: Path | None,
 @click.option("--lr-schedule", type=click.Choice(["constant", "cosine"]), default="constant",
               show_default=True,
               help="constant (official) or cosine: half a cosine from --lr at step 0 to 0 at --steps.")
+@click.option("--ema", default=0.0, show_default=True, type=float,
+              help="Decay per step of a moving average of the weights; validation, best and last "
+                   "then use the average. 0: none (official).")
 @click.option("--val-every", default=250, show_default=True, type=int)
 @click.option("--val-pairs", default=40, show_default=True, type=int, help="Per source; 0 = all.")
 @click.option("--save-every", default=50, show_default=True, type=int)
@@ -141,7 +144,7 @@ def train(data: str, val: str, out_dir: Path, resume: bool, steps: int, batch: i
               image_root: str | None, side_inputs: str | None, init_weights: str | None,
               select: str, resume_from: Path | None, lr_warmup: int, essential_weight: float,
               lr_schedule: str, label_px: float | None, virtual_points: str, augment: str,
-              point_scale: str) -> None:
+              point_scale: str, ema: float) -> None:
     """Train VSFormer (single process, or under torchrun for DDP)."""
     from rich.console import Console
 
@@ -158,7 +161,7 @@ def train(data: str, val: str, out_dir: Path, resume: bool, steps: int, batch: i
         init=init_weights,
         select=select, lr_warmup=lr_warmup, essential_weight=essential_weight,
         lr_schedule=lr_schedule, label_px=label_px, virtual_points=virtual_points,
-        augment=split_names(augment), point_scale=point_scale,
+        augment=split_names(augment), point_scale=point_scale, ema=ema,
     )
     summary = run_training(cfg, resume=resume, console=Console(stderr=True),
                     resume_from=None if resume_from is None else str(resume_from))

@@ -4,7 +4,10 @@ Recipe (official unless stated, reference §1.3, §4, §5.5):
 
 * Adam, ``lr = 1e-3 * global_batch / 32`` (global batch = per-process batch x world size), no
   weight decay, no schedule, no clipping. Options beyond the official recipe: a cosine decay
-  of the lr to 0 at the last step (``lr_schedule="cosine"``), another essential weight.
+  of the lr to 0 at the last step (``lr_schedule="cosine"``), another essential weight, and an
+  exponential moving average of the weights (``ema``: decay per optimiser step; validation,
+  ``best`` and ``last`` then use the average, which fine-tuning on a few pairs needs: there the
+  weights of one step and the next can differ by several AUC@5 points).
 * Loss: :class:`vsmatch.training.loss.MatchLoss` (classification 1.0 + essential 0.5); the essential
   term switches on after ``essential_warmup`` **real** optimiser steps (the official counter is
   buggy, see the loss module); default warm-up: 20 % of the planned steps.
@@ -33,6 +36,7 @@ step), ``val.csv``.
 from __future__ import annotations
 
 import contextlib
+import copy as _copy
 import csv
 import dataclasses
 import json
@@ -113,6 +117,7 @@ class TrainConfig:
     virtual_points: str = "official"  # VIRTUAL_POINTS: the essential loss's grid, official +-1 or over the matches
     augment: list[str] = field(default_factory=list)  # vsmatch.training.augment names (default none: official)
     point_scale: str = "focal"  # VSFormerConfig.point_scale of a new network: focal (official) or extent
+    ema: float = 0.0  # decay of the weights' moving average per optimiser step; 0: none (official)
 
     def resolved_lr(self, world: int) -> float:
         return self.lr if self.lr is not None else 1e-3 * self.batch * world / 32
@@ -268,6 +273,11 @@ class Trainer:
         if cfg.point_scale not in POINT_SCALES:  # before building anything
             raise InputError(f"unknown point scale {cfg.point_scale!r} (choose from {', '.join(POINT_SCALES)})")
         self.net = _build_network(cfg, self.device)
+        if not 0.0 <= cfg.ema < 1.0:
+            raise InputError(f"--ema must be in [0, 1), got {cfg.ema}")
+        # The averaged weights (what is validated and written when ema > 0); the start
+        # weights are its first value.
+        self.ema_net = _frozen_copy(self.net) if cfg.ema > 0 else None
         self.side_inputs = self.net.config.side_inputs
         self.lr = cfg.resolved_lr(self.world)
         scheduled_lr(self.lr, 0, cfg.steps, cfg.lr_schedule)  # an unknown schedule fails here, not mid-run
@@ -303,6 +313,8 @@ class Trainer:
             st = load_state(self.state_path)
             self.net.load_state_dict(st["model"])
             self.opt.load_state_dict(st["optimizer"])
+            if self.ema_net is not None:
+                self.ema_net.load_state_dict(st.get("ema", st["model"]))
             self.step = int(st["step"])
             self.best = {"auc5": float(st["best_auc5"]), "step": int(st["best_step"])}
             self.wall_before = float(st.get("wall_s", 0.0))
@@ -314,6 +326,8 @@ class Trainer:
             if meta.get("format") != SNAPSHOT_FORMAT:
                 raise InputError(f"--resume-from {resume_from}: not a training snapshot (vsmatch train writes OUT/snapshot.safetensors)")
             self.net.load_state_dict({k: v.to(self.device) for k, v in tensors.items()})
+            if self.ema_net is not None:
+                self.ema_net.load_state_dict(self.net.state_dict())
             self.step = int(meta["step"])
             self.best = {"auc5": float(meta["best_auc5"]), "step": int(meta["best_step"])}
             self.wall_before = float(meta.get("wall_s", 0.0))
@@ -331,6 +345,12 @@ class Trainer:
     def wall_s(self) -> float:
         return self.wall_before + time.time() - self.t_start
 
+    @property
+    def product(self) -> torch.nn.Module:
+        """The weights validated and written: the moving average when ``ema`` > 0, else the
+        network itself."""
+        return self.net if self.ema_net is None else self.ema_net
+
     def save(self) -> None:
         """state.pt (exact resume), last.safetensors and snapshot.safetensors (rank 0)."""
         if not self.is_main:
@@ -345,8 +365,9 @@ class Trainer:
             "lr_warm_from": -1 if self.lr_warm_from is None else self.lr_warm_from,
             "rng": rng_state(),
             "config": json.dumps(asdict(self.cfg)),
+            **({} if self.ema_net is None else {"ema": self.ema_net.state_dict()}),
         }, self.state_path)
-        save_weights(self.net, self.out / "last.safetensors", {"step": str(self.step), "train_config": asdict(self.cfg)})
+        save_weights(self.product, self.out / "last.safetensors", {"step": str(self.step), "train_config": asdict(self.cfg)})
         save_snapshot(self.net, self.out / "snapshot.safetensors", self.step, self.best, self.wall_s(), self.cfg)
 
     # ------------------------------------------------------------------ one step
@@ -389,6 +410,8 @@ class Trainer:
                 for g in self.opt.param_groups:
                     g["lr"] = lr
                 self.opt.step()
+                if self.ema_net is not None:
+                    _ema_update(self.ema_net, self.net, self.cfg.ema)
                 skipped = 0
         self.skipped_total += skipped
         self.step += 1
@@ -414,7 +437,7 @@ class Trainer:
         if not self.val_caches:
             return
         if self.is_main:
-            res = validate(self.net, self.val_caches, self.cfg.val_pairs, self.device)
+            res = validate(self.product, self.val_caches, self.cfg.val_pairs, self.device)
             mean = res["mean"]["auc5" if self.cfg.select == "e_hat" else "kp_auc5"]
             for name, r in res.items():
                 _append_csv(self.out / "val.csv", VAL_FIELDS, {"step": self.step, "source": name, **r})
@@ -422,7 +445,7 @@ class Trainer:
             improved = mean > self.best["auc5"]
             if improved:
                 self.best = {"auc5": mean, "step": self.step}
-                save_weights(self.net, self.out / "best.safetensors", {
+                save_weights(self.product, self.out / "best.safetensors", {
                     "step": str(self.step), "val_auc5_mean": f"{mean:.4f}", "select": self.cfg.select,
                     "val": {k: {kk: round(vv, 4) for kk, vv in v.items()} for k, v in res.items()},
                     "train_config": asdict(self.cfg)})
@@ -505,6 +528,26 @@ class Trainer:
                 self._say(f"DDP: {self.world} ranks, parameters {'identical' if out['ranks_in_sync'] else 'DIFFER'}")
             dist.barrier()
         return out
+
+
+def _frozen_copy(net: torch.nn.Module) -> torch.nn.Module:
+    copy = _copy.deepcopy(net)
+    for p in copy.parameters():
+        p.requires_grad_(False)
+    return copy
+
+
+@torch.no_grad()
+def _ema_update(avg: torch.nn.Module, net: torch.nn.Module, decay: float) -> None:
+    """avg <- decay avg + (1 - decay) net, parameters and floating buffers (BatchNorm's running
+    statistics); integer buffers (BatchNorm's step counter) are copied."""
+    for a, p in zip(avg.parameters(), net.parameters()):
+        a.lerp_(p, 1.0 - decay)
+    for a, b in zip(avg.buffers(), net.buffers()):
+        if a.is_floating_point():
+            a.lerp_(b, 1.0 - decay)
+        else:
+            a.copy_(b)
 
 
 def train(cfg: TrainConfig, resume: bool = False, console: Any = None,
