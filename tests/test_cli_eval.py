@@ -8,6 +8,7 @@ from pathlib import Path
 from conftest import run_cli
 
 from vsmatch.evaluate import load_report, summarize_method
+from vsmatch.features import DEFAULT_MAX_SIZE
 
 SUMMARY_KEYS = {"auc5", "auc10", "auc20", "map5", "map10", "map20", "median_err_R",
                 "median_err_t", "failures", "time_per_pair"}
@@ -23,6 +24,7 @@ def test_eval_kitti_subset_table_and_json(tmp_path: Path, shared_data: Path) -> 
         assert word in proc.stdout, proc.stdout
     raw = json.loads(out.read_text())  # strict JSON (no Infinity/NaN)
     assert raw["num_pairs"] == 5 and list(raw["methods"]) == ["magsac", "ratio+magsac"]
+    assert raw["settings"]["max_size"] == DEFAULT_MAX_SIZE and raw["settings"]["intrinsics"] == "gt"
     names = [p["name0"] for p in raw["pairs"]]
     lines = [ln.split()[0] for ln in (root / "pairs_gt.txt").read_text().splitlines()
              if ln.strip() and not ln.startswith("#")]

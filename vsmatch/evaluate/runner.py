@@ -362,6 +362,7 @@ def build_report(
             "dist": settings.dist,
             "gt_epi_threshold": GT_EPI_THRESHOLD,
             "intrinsics": settings.intrinsics,
+            "max_size": settings.max_size,
         },
         "num_pairs": len(records),
         "frontend_time_per_pair": float(np.median(front)) if front else None,
