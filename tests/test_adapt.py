@@ -90,6 +90,8 @@ def test_reconstruction_registers_the_photos(adapted):
     assert rep["reconstruction"]["num_images"] == 8
     assert rep["reconstruction"]["num_registered"] >= 7
     assert rep["reconstruction"]["method"] == "ratio+poselib"
+    summary = json.loads((adapted["out"] / "reconstruction" / "summary.json").read_text())
+    assert rep["settings"]["min_inliers"] == summary["settings"]["min_inliers"] == 100
 
 
 def test_pseudo_ground_truth_agrees_with_the_real_one(adapted, shared_data):
@@ -233,7 +235,8 @@ def test_adapted_weights_export_to_onnx(adapted, tmp_path):
     assert (tmp_path / "a.onnx").stat().st_size > 1_000_000
 
 
-@pytest.mark.parametrize("case", ["one_photo", "unreadable", "bad_weights", "too_few_registered"])
+@pytest.mark.parametrize("case", ["one_photo", "unreadable", "bad_weights", "too_few_registered",
+                                  "min_inliers_too_high", "min_inliers_zero"])
 def test_bad_input_is_one_line(case, tmp_path, shared_data):
     photos = tmp_path / "photos"
     extra: list[str] = []
@@ -251,6 +254,10 @@ def test_bad_input_is_one_line(case, tmp_path, shared_data):
         extra = ["--K", tmp_path / "K.txt", "--minutes", "0.1"]
         (tmp_path / "K.txt").write_text(K_LINE)
         want = 3
+    elif case.startswith("min_inliers"):  # no pair of entry-P10 has 5000 inliers of 2000 matches
+        link_images(shared_data / ENTRY, photos, NAMES[:4])
+        extra = ["--min-inliers", "5000" if case.endswith("high") else "0"]
+        want = 3 if case.endswith("high") else 2
     else:
         link_images(shared_data / ENTRY, photos, NAMES[:4])
         (tmp_path / "w.safetensors").write_bytes(b"garbage")
@@ -259,6 +266,24 @@ def test_bad_input_is_one_line(case, tmp_path, shared_data):
     assert r.returncode == want, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in r.stderr, r.stderr
+    if case.startswith("min_inliers"):  # the line names the option to change
+        assert "--min-inliers" in lines[0], lines[0]
+
+
+def test_a_setting_added_later_reads_as_its_default(tmp_path):
+    """A folder made before ``min_inliers`` existed resumes at the default and refuses another."""
+    from dataclasses import asdict
+
+    from vsmatch.adapt.run import VERSION, AdaptSettings, _check_settings
+    from vsmatch.errors import InputError
+
+    old = {"version": VERSION, **asdict(AdaptSettings("photos"))}
+    del old["min_inliers"]
+    (tmp_path / "adapt.json").write_text(json.dumps(old))
+    _check_settings(tmp_path, AdaptSettings("photos"))  # the default: the same settings
+    (tmp_path / "adapt.json").write_text(json.dumps(old))
+    with pytest.raises(InputError, match="min_inliers"):
+        _check_settings(tmp_path, AdaptSettings("photos", min_inliers=30))
 
 
 # ----------------------------------------------------------------------------- units

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from vsmatch.batch import BatchSettings, list_images
-from vsmatch.colmap import reconstruct
+from vsmatch.colmap import MIN_NUM_INLIERS, reconstruct
 from vsmatch.errors import EstimationError, InputError
 
 METHOD = "ratio+poselib"
@@ -41,11 +41,12 @@ def registered(summary: dict[str, Any]) -> list[str]:
 
 
 def reconstruct_photos(photos: str | Path, out: str | Path, *, k_file: str | Path | None,
-                       max_size: int, workers: int = 1, progress: bool = False,
-                       console=None) -> dict[str, Any]:
+                       max_size: int, min_inliers: int = MIN_NUM_INLIERS, workers: int = 1,
+                       progress: bool = False, console=None) -> dict[str, Any]:
     """Reconstruct ``photos`` into ``out`` (skipped when already finished); returns its
     summary (``vsmatch reconstruct``'s summary.json). EstimationError when fewer than
-    MIN_REGISTERED images are registered."""
+    MIN_REGISTERED images are registered. ``min_inliers``: pairs with fewer inlier matches stay
+    out of the mapper's view graph (``reconstruct --min-inliers``)."""
     photos = Path(photos)
     if not photos.is_dir():
         raise InputError(f"PHOTOS must be a folder of photos: {photos}")
@@ -57,7 +58,7 @@ def reconstruct_photos(photos: str | Path, out: str | Path, *, k_file: str | Pat
     if summary is None:
         settings = BatchSettings(method=METHOD, max_size=max_size)
         reconstruct(photos, out, k_file=k_file, settings=settings, workers=workers,
-                    progress=progress, console=console)
+                    min_inliers=min_inliers, progress=progress, console=console)
         summary = finished(out)
         if summary is None:  # reconstruct raises when it makes no model
             raise EstimationError(f"the reconstruction in {out} made no model")
@@ -65,6 +66,7 @@ def reconstruct_photos(photos: str | Path, out: str | Path, *, k_file: str | Pat
     if len(got) < MIN_REGISTERED:
         raise EstimationError(
             f"only {len(got)} of {summary['num_images']} photos were registered in one model "
-            f"(adapt needs {MIN_REGISTERED}+ of one place, seen from overlapping viewpoints); "
+            f"(adapt needs {MIN_REGISTERED}+ of one place, seen from overlapping viewpoints; "
+            f"photos with little texture may need a lower --min-inliers); "
             f"see {Path(out) / 'summary.json'}")
     return summary

@@ -13,10 +13,11 @@ import json
 import os
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from vsmatch.colmap import MIN_NUM_INLIERS
 from vsmatch.errors import InputError, Interrupted
 from vsmatch.features import DEFAULT_MAX_SIZE
 from vsmatch.files import write_bytes_atomic
@@ -42,11 +43,13 @@ class AdaptSettings:
     seed: int = pairs.SEED
     max_size: int = DEFAULT_MAX_SIZE  # the inference front end the adapted weights will run behind
     replay: str = finetune.REPLAY
+    min_inliers: int = MIN_NUM_INLIERS  # the mapper's view graph (reconstruct --min-inliers)
     minutes: float = MINUTES
     workers: int = WORKERS
 
 
 _MAY_CHANGE = ("minutes", "workers")
+_DEFAULTS = {f.name: f.default for f in fields(AdaptSettings)}
 
 
 def _check_settings(out: Path, s: AdaptSettings) -> None:
@@ -57,7 +60,8 @@ def _check_settings(out: Path, s: AdaptSettings) -> None:
             old = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
             raise InputError(f"cannot read {path}: {exc}") from None
-        diff = [k for k in new if k not in _MAY_CHANGE and old.get(k) != new[k]]
+        # A setting added after the folder was made reads as its default there.
+        diff = [k for k in new if k not in _MAY_CHANGE and old.get(k, _DEFAULTS.get(k)) != new[k]]
         if diff:
             k = diff[0]
             raise InputError(f"{out} holds an adaptation made with other settings ({k} "
@@ -122,6 +126,8 @@ def _adapt(photos: Path, out: Path, s: AdaptSettings, progress: bool, console) -
         raise InputError(f"--minutes must be positive, got {s.minutes}")
     if s.workers < 1:
         raise InputError(f"--workers must be >= 1, got {s.workers}")
+    if s.min_inliers < 1:
+        raise InputError(f"--min-inliers must be >= 1, got {s.min_inliers}")
     if s.k_file is not None and not Path(s.k_file).is_file():
         raise InputError(f"--K file not found: {s.k_file}")
     n_synth, replay_caches = finetune.parse_replay(s.replay)
@@ -139,7 +145,8 @@ def _adapt(photos: Path, out: Path, s: AdaptSettings, progress: bool, console) -
 
     with st.run("reconstruct", done=reconstruct.finished(rec_dir) is not None):
         summary = reconstruct.reconstruct_photos(photos, rec_dir, k_file=s.k_file, max_size=s.max_size,
-                                                 workers=s.workers, progress=progress, console=console)
+                                                 min_inliers=s.min_inliers, workers=s.workers,
+                                                 progress=progress, console=console)
     for name, why in summary.get("left_out", {}).items():
         st.say(f"[yellow]warning:[/] {name} left out: {why}")
 

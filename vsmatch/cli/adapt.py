@@ -11,6 +11,7 @@ from vsmatch.adapt import adapt as run_adapt
 from vsmatch.adapt.run import MINUTES
 from vsmatch.cli.app import main
 from vsmatch.cli.options import max_size_option
+from vsmatch.colmap import MIN_NUM_INLIERS
 
 
 @main.command("adapt")
@@ -35,10 +36,15 @@ from vsmatch.cli.options import max_size_option
               help="Seed of the held-out draw and the training order.")
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1),
               help="Processes for the pairs of the reconstruction, threads for training.")
+@click.option("--min-inliers", default=MIN_NUM_INLIERS, show_default=True, type=int,
+              help="Pairs with fewer inlier matches stay out of the reconstruction (reconstruct "
+                   "--min-inliers); photos with little texture (a few hundred keypoints) may "
+                   "need 30-50 (docs/adapt.md).")
 @max_size_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars; only errors and the result line.")
 def adapt(photos: Path, out_dir: Path, k_file: Path | None, weights: str, minutes: float,
-          holdout: float, replay: str, seed: int, workers: int, max_size: int, quiet: bool) -> None:
+          holdout: float, replay: str, seed: int, workers: int, min_inliers: int, max_size: int,
+          quiet: bool) -> None:
     """Fine-tune the network for one place from a folder of its photos (no poses needed).
 
     Reconstructs the photos (ratio+poselib, pycolmap's mapper), turns co-visible pairs into
@@ -49,7 +55,8 @@ def adapt(photos: Path, out_dir: Path, k_file: Path | None, weights: str, minute
 
     settings = AdaptSettings(photos=str(photos), k_file=None if k_file is None else str(k_file),
                              weights=weights, holdout=holdout, seed=seed, max_size=max_size,
-                             replay=replay, minutes=minutes, workers=workers)
+                             replay=replay, min_inliers=min_inliers, minutes=minutes,
+                             workers=workers)
     doc = run_adapt(photos, out_dir, settings, progress=not quiet,
                 console=Console(stderr=True, quiet=quiet))
     if not quiet:

@@ -155,7 +155,8 @@ def reconstruct(images: str | Path, out: str | Path, *, k_file: str | Path | Non
     write_summary(rep)
     if not models:
         raise EstimationError(f"the mapper registered no images ({db.num_verified} of "
-                              f"{db.num_pairs} pairs have {min_inliers}+ inliers); "
+                              f"{db.num_pairs} pairs have {min_inliers}+ inliers; photos with "
+                              f"little texture may need a lower --min-inliers); "
                               f"see {out / 'summary.json'}")
     return rep
 
