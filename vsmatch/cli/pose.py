@@ -258,7 +258,7 @@ def batch(source: Path, out_dir: Path, pairs_file: Path | None, root: Path | Non
 @network_options
 @click.option("--mapper", type=click.Choice(["incremental", "global"]), default="incremental",
               show_default=True, help="pycolmap's incremental mapper, or its global one (GLOMAP).")
-@click.option("--min-inliers", default=100, show_default=True, type=int,
+@click.option("--min-inliers", default=colmap.MIN_NUM_INLIERS, show_default=True, type=int,
               help="Pairs with fewer inlier matches stay out of the mapper's view graph (COLMAP's "
                    "min_num_matches, 15 in COLMAP): keeps out the confident but wrong poses of "
                    "pairs that see alike structure (docs/colmap.md).")
