@@ -4,6 +4,9 @@ No real export here: the foreign graphs are tiny hand-made ONNX models.
 """
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +14,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper
 
-from conftest import read_gt_pair, run_cli
+from conftest import REPO_ROOT, read_gt_pair, run_cli
 from vsmatch.errors import InputError, TooFewMatchesError, VsmatchError, WeightsError
 from vsmatch.runtime import get_pruner
 from vsmatch.runtime.onnx_backend import OnnxPruner
@@ -158,19 +161,42 @@ def test_cli_pair_bad_graphs(tmp_path: Path, pair_args: list[str]) -> None:
     _assert_cli_error(run_cli("pair", *pair_args), 2, "--onnx")
 
 
+CHECK_BEFORE_LOADING = r"""
+import sys
+from vsmatch.cli import main
+for args in sys.argv[1:]:
+    try:
+        main(args.split("|"), prog_name="vsmatch")
+    except SystemExit as exc:
+        print(exc.code, "torch" in sys.modules, flush=True)
+"""
+
+
 def test_cli_export_bad_arguments(tmp_path: Path) -> None:
-    out = tmp_path / "g.onnx"
-    _assert_cli_error(run_cli("export-onnx", "--weights", tmp_path / "nope.safetensors", "--out", out),
-                      2, "not found")
+    """Each bad argument: exit 2, one line, before torch is imported (it used to take the
+    3-4 s of the import) -- but for unreadable weights, which takes reading them."""
+    out = str(tmp_path / "g.onnx")
+    cases = [
+        (["--weights", str(tmp_path / "nope.safetensors"), "--out", out], "weights file not found"),
+        (["--out", str(tmp_path / "no" / "such" / "g.onnx")], "output folder does not exist"),
+        (["--out", str(tmp_path / "g.pt")], "must end in .onnx"),
+        (["--out", out, "--opset", "11"], "--opset 11"),
+        (["--out", out, "--check-sizes", "abc"], "--check-sizes"),
+        (["--out", out, "--check-sizes", "8"], ">= 16"),
+        (["--out", out, "--tolerance", "0"], "--tolerance"),
+    ]
+    proc = subprocess.run([sys.executable, "-c", CHECK_BEFORE_LOADING,
+                           *("|".join(["export-onnx", *args]) for args, _ in cases)],
+                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
+    assert proc.stdout.splitlines() == ["2 False"] * len(cases), proc.stdout + proc.stderr
+    errors = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(errors) == len(cases), proc.stderr
+    for (_, needle), line in zip(cases, errors):
+        assert line.startswith("error: ") and needle in line, line
     junk = tmp_path / "junk.safetensors"
     junk.write_bytes(b"\x00" * 64)
     _assert_cli_error(run_cli("export-onnx", "--weights", junk, "--out", out), 2, "cannot read weights")
-    _assert_cli_error(run_cli("export-onnx", "--out", tmp_path / "no" / "such" / "g.onnx"), 2,
-                      "output folder does not exist")
-    _assert_cli_error(run_cli("export-onnx", "--out", tmp_path / "g.pt"), 2, "must end in .onnx")
-    _assert_cli_error(run_cli("export-onnx", "--out", out, "--opset", "11"), 2, "--opset 11")
-    _assert_cli_error(run_cli("export-onnx", "--out", out, "--check-sizes", "abc"), 2, "--check-sizes")
-    _assert_cli_error(run_cli("export-onnx", "--out", out, "--check-sizes", "8"), 2, ">= 16")
     assert not any(tmp_path.glob("*.onnx*")), "a failed export left a file behind"
 
 

@@ -7,6 +7,7 @@ import click
 
 from vsmatch.cli.app import main
 from vsmatch.errors import InputError
+from vsmatch.export.request import check_request
 
 
 @main.command("export-onnx")
@@ -30,14 +31,16 @@ def export_onnx(weights: str, out_file: Path, opset: int, check_sizes: str, tole
     from rich.console import Console
     from rich.table import Table
 
-    from vsmatch.export import export_onnx as write_graph  # imports torch: only this command needs it
-
     try:
         sizes = tuple(int(s) for s in check_sizes.split(",") if s.strip())
     except ValueError:
         raise InputError(f"--check-sizes must be comma-separated integers, got {check_sizes!r}") from None
     if not tolerance > 0:
         raise InputError(f"--tolerance must be positive, got {tolerance}")
+    check_request(weights, out_file, opset, sizes)  # a bad argument is one line before torch loads
+
+    from vsmatch.export import export_onnx as write_graph  # imports torch: only this command needs it
+
     rep = write_graph(weights, out_file, opset=opset, check_sizes=sizes, tolerance=tolerance,
                       weightless=weightless)
     if quiet:

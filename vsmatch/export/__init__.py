@@ -20,7 +20,7 @@ The graph (``vsmatch export-onnx``, :func:`export_onnx`) computes exactly what
     with N1 = N // 2 and N2 = N1 // 2 computed from the real N at run time.
 
 Modules: ``graph`` (the traced module and the graph passes), ``check`` (the self-check),
-``exporter`` (``export_onnx``).
+``exporter`` (``export_onnx``), ``request`` (the checks of a request, torch-free).
 
 What the export changes (reference §8), all without changing the arithmetic:
 
@@ -41,14 +41,27 @@ would make up to float32 score margins (:func:`decision_violation`); with the de
 replayed, scores and E (up to sign) agree within ``tolerance``.  The own-decision differences
 are reported too (they are what a user sees; near-ties of random weights can flip a decision).
 """
-from vsmatch.export.check import (CHECK_SIZES, TOLERANCE, ExportCheck, compare, decision_violation, float32_margins,
-                                  sample_input, torch_outputs)
-from vsmatch.export.exporter import ExportReport, export_onnx
-from vsmatch.export.graph import (DEFAULT_OPSET, FORMAT, FORMAT_VERSION, INPUT_NAMES, OUTPUT_NAMES, PrunerGraph,
-                                  export_ready, reductions_as_matmul, tidy)
+import importlib
 
-__all__ = [
-    "CHECK_SIZES", "DEFAULT_OPSET", "FORMAT", "FORMAT_VERSION", "INPUT_NAMES", "OUTPUT_NAMES", "TOLERANCE",
-    "ExportCheck", "ExportReport", "PrunerGraph", "compare", "decision_violation", "export_onnx", "export_ready",
-    "float32_margins", "reductions_as_matmul", "sample_input", "tidy", "torch_outputs",
-]
+# Where each name lives.  They are imported on first use (PEP 562), so that
+# ``vsmatch.export.request`` -- what ``vsmatch export-onnx`` checks before anything heavy
+# loads -- can be imported without torch; everything else here needs torch.
+_HOME = {
+    **dict.fromkeys(("CHECK_SIZES", "TOLERANCE", "ExportCheck", "compare", "decision_violation",
+                     "float32_margins", "sample_input", "torch_outputs"), "check"),
+    **dict.fromkeys(("ExportReport", "export_onnx"), "exporter"),
+    **dict.fromkeys(("FORMAT", "FORMAT_VERSION", "INPUT_NAMES", "OUTPUT_NAMES", "PrunerGraph", "export_ready",
+                     "reductions_as_matmul", "tidy"), "graph"),
+    **dict.fromkeys(("DEFAULT_OPSET", "OPSETS", "check_request"), "request"),
+}
+__all__ = sorted(_HOME)
+
+
+def __getattr__(name: str):
+    if name not in _HOME:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_HOME[name]}"), name)
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_HOME))

@@ -21,8 +21,9 @@ from torch import nn
 from vsmatch import __version__
 from vsmatch.errors import InputError, VsmatchError
 from vsmatch.export.check import CHECK_SIZES, TOLERANCE, ExportCheck, compare, sample_input
-from vsmatch.export.graph import (DEFAULT_OPSET, FORMAT, FORMAT_VERSION, INPUT_NAMES, OPSETS, OUTPUT_NAMES, PrunerGraph,
-                                  export_ready, parameters_as_inputs, reductions_as_matmul, tidy)
+from vsmatch.export.graph import (FORMAT, FORMAT_VERSION, INPUT_NAMES, OUTPUT_NAMES, PrunerGraph, export_ready,
+                                  parameters_as_inputs, reductions_as_matmul, tidy)
+from vsmatch.export.request import DEFAULT_OPSET, check_request
 from vsmatch.files import weights_digest
 from vsmatch.geometry import JACOBI_SWEEPS
 from vsmatch.model import DEFAULT_WEIGHTS, MIN_POINTS, load
@@ -130,17 +131,7 @@ def export_onnx(
     import onnx
 
     out = Path(out)
-    if opset not in OPSETS:
-        raise InputError(f"--opset {opset} is not supported; choose {OPSETS.start}..{OPSETS.stop - 1}")
-    if out.suffix != ".onnx":
-        raise InputError(f"output file must end in .onnx, got {out}")
-    if not out.parent.is_dir():
-        raise InputError(f"output folder does not exist: {out.parent}")
-    if not check_sizes:
-        raise InputError("the export check needs at least one sample size")
-
-    if min(check_sizes) < MIN_POINTS:
-        raise InputError(f"check sizes must be >= {MIN_POINTS}")
+    check_request(weights, out, opset, check_sizes)
     net, label, sha = _load_net(weights)
     if weightless and not sha:
         raise InputError("a weightless export is checked with a weights file: pass --weights FILE")

@@ -19,8 +19,6 @@ FORMAT_VERSION = "1"
 INPUT_NAMES = ("x", "image0", "image1")
 OUTPUT_NAMES = ("scores", "E", "epi", "kept", "idx_prune1", "idx_prune2", "knn_it1", "knn_it2")
 DECISIONS = ("knn_it1", "idx_prune1", "knn_it2", "idx_prune2")
-DEFAULT_OPSET = 18
-OPSETS = range(18, 24)  # what torch 2.13's exporter writes and onnxruntime 1.32 runs
 
 
 def graph_outputs(out: dict[str, Any]) -> tuple[Tensor, ...]:
