@@ -64,8 +64,9 @@ def densify(export: BatchExport, image_root: str | Path, cache_dir: str | Path, 
     under the pair's E as its inliers (its pose unchanged). Where the ratio test leaves fewer
     guided matches than the pair's own inliers (weak texture), the pair keeps its own inliers
     instead, in the dense keypoints' indices (OpenCV's 2000 strongest SIFT keypoints are
-    among its 8000; a keypoint not found there drops its match), one to one: a pair the batch
-    verified never reaches the mapper with fewer matches. Pairs with fewer inliers keep their
+    among its 8000; a keypoint not found there drops its match), one to one (a second match of
+    a keypoint is dropped too): such a pair reaches the mapper with its own verified inliers
+    less those drops, never with the fewer guided ones. Pairs with fewer inliers keep their
     pose but get no matches (the mapper would not use them; matching them would cost as much
     as the others). ``progress(label, done, total)`` is called per image ("SIFT-N") and per
     pair ("guided matching")."""
