@@ -1,5 +1,5 @@
 """What an export request must satisfy, checked before torch loads (``vsmatch export-onnx``
-answers a bad argument in a fraction of a second, not after the import of torch)."""
+answers a bad argument without waiting for the import of torch)."""
 from __future__ import annotations
 
 from pathlib import Path
