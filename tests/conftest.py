@@ -84,6 +84,27 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 600) -> subpro
     )
 
 
+_CASES_IN_ONE_PROCESS = r"""
+import sys
+from vsmatch.cli import main
+for args in sys.argv[1:]:
+    try:
+        main(args.split("|"), prog_name="vsmatch")
+    except SystemExit as exc:
+        print(exc.code, "torch" in sys.modules, "onnxruntime" in sys.modules, flush=True)
+"""
+
+
+def run_cli_cases(cases: list[list[str]]) -> subprocess.CompletedProcess:
+    """Each argument list through ``vsmatch.cli.main`` in turn, in one fresh interpreter; its
+    stdout has a line per case: the exit code, whether torch and whether onnxruntime were
+    imported by then (for errors that must come before anything heavy loads)."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return subprocess.run([sys.executable, "-c", _CASES_IN_ONE_PROCESS, *("|".join(map(str, c)) for c in cases)],
+                          cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=120)
+
+
 def network_input(folder: Path, index: int, side_inputs: tuple[str, ...] = ()):
     """The network input of a real pair (SIFT NN matches, K-normalised) as the pipeline builds
     it: x (1, N, 4 + k) float32 (coordinates, then the k ``side_inputs`` columns of

@@ -2,15 +2,13 @@
 an option does, `-q` that means quiet, and missing files reported before anything heavy loads."""
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 import pytest
 from click.testing import CliRunner
 
-from conftest import REPO_ROOT, run_cli
+from conftest import run_cli, run_cli_cases
 from vsmatch.cli import main
 
 
@@ -92,17 +90,6 @@ def test_pair_quiet_prints_nothing_but_errors(example_pair: Path, tmp_path: Path
     assert quiet.returncode == 0 and quiet.stdout == "" and quiet.stderr == "", quiet.stderr
 
 
-CHECK_BEFORE_LOADING = r"""
-import sys
-from vsmatch.cli import main
-for args in sys.argv[1:]:
-    try:
-        main(args.split("|"), prog_name="vsmatch")
-    except SystemExit as exc:
-        print(exc.code, "torch" in sys.modules, "onnxruntime" in sys.modules, flush=True)
-"""
-
-
 def test_missing_files_are_reported_before_the_network_loads(example_pair: Path,
                                                               tmp_path: Path) -> None:
     """A missing image, --weights, --onnx or K: exit 2 with torch never imported (the checks
@@ -120,9 +107,7 @@ def test_missing_files_are_reported_before_the_network_loads(example_pair: Path,
         ["eval", str(e / "pose_gt.txt"), "--root", str(e), "--methods", "vsformer",
          "--weights", missing + ".pth"],
     ]
-    proc = subprocess.run([sys.executable, "-c", CHECK_BEFORE_LOADING, *("|".join(c) for c in cases)],
-                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=120,
-                          env={**__import__("os").environ, "PYTHONPATH": str(REPO_ROOT)})
+    proc = run_cli_cases(cases)
     lines = proc.stdout.split("\n")[:-1]
     assert lines == ["2 False False"] * len(cases), proc.stdout + proc.stderr
     errors = [ln for ln in proc.stderr.splitlines() if ln.strip()]

@@ -4,9 +4,6 @@ No real export here: the foreign graphs are tiny hand-made ONNX models.
 """
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +11,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper
 
-from conftest import REPO_ROOT, read_gt_pair, run_cli
+from conftest import read_gt_pair, run_cli, run_cli_cases
 from vsmatch.errors import InputError, TooFewMatchesError, VsmatchError, WeightsError
 from vsmatch.runtime import get_pruner
 from vsmatch.runtime.onnx_backend import OnnxPruner
@@ -161,17 +158,6 @@ def test_cli_pair_bad_graphs(tmp_path: Path, pair_args: list[str]) -> None:
     _assert_cli_error(run_cli("pair", *pair_args), 2, "--onnx")
 
 
-CHECK_BEFORE_LOADING = r"""
-import sys
-from vsmatch.cli import main
-for args in sys.argv[1:]:
-    try:
-        main(args.split("|"), prog_name="vsmatch")
-    except SystemExit as exc:
-        print(exc.code, "torch" in sys.modules, flush=True)
-"""
-
-
 def test_cli_export_bad_arguments(tmp_path: Path) -> None:
     """Each bad argument: exit 2, one line, before torch is imported (it used to take the
     3-4 s of the import) -- but for unreadable weights, which takes reading them."""
@@ -185,11 +171,8 @@ def test_cli_export_bad_arguments(tmp_path: Path) -> None:
         (["--out", out, "--check-sizes", "8"], ">= 16"),
         (["--out", out, "--tolerance", "0"], "--tolerance"),
     ]
-    proc = subprocess.run([sys.executable, "-c", CHECK_BEFORE_LOADING,
-                           *("|".join(["export-onnx", *args]) for args, _ in cases)],
-                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=120,
-                          env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
-    assert proc.stdout.splitlines() == ["2 False"] * len(cases), proc.stdout + proc.stderr
+    proc = run_cli_cases([["export-onnx", *args] for args, _ in cases])
+    assert proc.stdout.splitlines() == ["2 False False"] * len(cases), proc.stdout + proc.stderr
     errors = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(errors) == len(cases), proc.stderr
     for (_, needle), line in zip(cases, errors):
