@@ -6,6 +6,7 @@ from pathlib import Path
 import click
 
 from vsmatch.cli.app import main
+from vsmatch.cli.options import check_network_files
 from vsmatch.errors import InputError
 from vsmatch.export.request import check_request
 
@@ -37,7 +38,9 @@ def export_onnx(weights: str, out_file: Path, opset: int, check_sizes: str, tole
         raise InputError(f"--check-sizes must be comma-separated integers, got {check_sizes!r}") from None
     if not tolerance > 0:
         raise InputError(f"--tolerance must be positive, got {tolerance}")
-    check_request(weights, out_file, opset, sizes)  # a bad argument is one line before torch loads
+    # a bad argument is one line before torch loads
+    check_network_files("vsformer", weights, "torch", None)
+    check_request(out_file, opset, sizes)
 
     from vsmatch.export import export_onnx as write_graph  # imports torch: only this command needs it
 

@@ -131,7 +131,7 @@ def export_onnx(
     import onnx
 
     out = Path(out)
-    check_request(weights, out, opset, check_sizes)
+    check_request(out, opset, check_sizes)
     net, label, sha = _load_net(weights)
     if weightless and not sha:
         raise InputError("a weightless export is checked with a weights file: pass --weights FILE")

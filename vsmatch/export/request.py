@@ -3,18 +3,17 @@ answers a bad argument without waiting for the import of torch)."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
-from vsmatch.errors import InputError, WeightsError
+from vsmatch.errors import InputError
 from vsmatch.runtime.onnx_backend import MIN_POINTS
 
 DEFAULT_OPSET = 18
 OPSETS = range(18, 24)  # what torch 2.13's exporter writes and onnxruntime 1.32 runs
 
 
-def check_request(weights: Any, out: str | Path, opset: int, check_sizes: tuple[int, ...]) -> None:
-    """InputError (a bad ``out``, ``opset`` or ``check_sizes``) or WeightsError (a ``weights``
-    path that is not a file; "default" and an in-memory network pass) in one line."""
+def check_request(out: str | Path, opset: int, check_sizes: tuple[int, ...]) -> None:
+    """InputError for a bad ``out``, ``opset`` or ``check_sizes``, in one line (a missing
+    weights file: ``vsmatch.model.load``, or before torch ``cli.options.check_network_files``)."""
     out = Path(out)
     if opset not in OPSETS:
         raise InputError(f"--opset {opset} is not supported; choose {OPSETS.start}..{OPSETS.stop - 1}")
@@ -26,5 +25,3 @@ def check_request(weights: Any, out: str | Path, opset: int, check_sizes: tuple[
         raise InputError("the export check needs at least one sample size")
     if min(check_sizes) < MIN_POINTS:
         raise InputError(f"check sizes must be >= {MIN_POINTS}")
-    if isinstance(weights, (str, Path)) and str(weights) != "default" and not Path(weights).is_file():
-        raise WeightsError(f"weights file not found: {weights}")
