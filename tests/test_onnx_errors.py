@@ -4,6 +4,7 @@ No real export here: the foreign graphs are tiny hand-made ONNX models.
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,8 @@ from onnx import TensorProto, helper
 from conftest import read_gt_pair, run_cli, run_cli_cases
 from vsmatch.errors import InputError, TooFewMatchesError, VsmatchError, WeightsError
 from vsmatch.runtime import get_pruner
-from vsmatch.runtime.onnx_backend import OnnxPruner
+from vsmatch.runtime import DEFAULT_WEIGHTS_FILE
+from vsmatch.runtime.onnx_backend import WEIGHTLESS_GRAPH, OnnxPruner, _input_difference, fill_weightless
 
 
 def _graph(path: Path, x_shape=(1, "N", 4), names=("x", "image0", "image1"),
@@ -70,7 +72,7 @@ def test_truncated_graph(tmp_path: Path) -> None:
     [
         ({"x_shape": (1, "N", 3)}, "input 'x' is tensor\\(float\\) \\[1, 'N', 3\\], expected float32 \\(1, N, 4\\)"),
         ({"x_shape": (1, 2000, 4)}, "input 'x'"),  # N frozen at export time
-        ({"names": ("points", "image0", "image1")}, "inputs \\['image0', 'image1', 'points'\\]"),
+        ({"names": ("points", "image0", "image1")}, "no input 'x'; 1 other input: 'points'"),
         ({"outputs": ("scores", "E", "epi")}, "no output 'kept'"),
         ({"meta": {"vsmatch_format": "something.else"}}, "not a vsmatch pruner"),
     ],
@@ -118,11 +120,33 @@ def test_both_backends_refuse_bad_input_alike(tmp_path: Path, backend: str) -> N
         _one_line(e.value)
 
 
-def test_get_pruner_needs_a_graph() -> None:
-    with pytest.raises(WeightsError, match="--onnx"):
-        get_pruner(backend="onnx")
+def test_get_pruner_onnx_graphs(tmp_path: Path, monkeypatch) -> None:
+    """backend "onnx" without a graph runs the shipped weightless graph with the weights; a
+    weightless graph alone, or a graph with weights of its own plus a weights file, is refused."""
+    monkeypatch.setenv("VSMATCH_CACHE_DIR", str(tmp_path / "cache"))
+    pr = get_pruner(backend="onnx")
+    assert pr.backend == "onnx" and pr.weights == DEFAULT_WEIGHTS_FILE
     with pytest.raises(WeightsError, match="not found"):
         get_pruner(backend="onnx", onnx="/nonexistent/vsformer.onnx")
+    before = sorted((tmp_path / "cache").rglob("*.onnx"))
+    with pytest.raises(WeightsError, match="is weightless .* --weights FILE.safetensors") as e:
+        get_pruner(backend="onnx", onnx=str(WEIGHTLESS_GRAPH))
+    _one_line(e.value)
+    assert sorted((tmp_path / "cache").rglob("*.onnx")) == before  # nothing cached for it
+    own = _graph(tmp_path / "own.onnx")
+    with pytest.raises(WeightsError, match="holds its own weights") as e:
+        get_pruner(backend="onnx", onnx=str(own), weights=str(DEFAULT_WEIGHTS_FILE))
+    _one_line(e.value)
+    with pytest.raises(WeightsError, match="holds its own weights"):
+        fill_weightless(own, DEFAULT_WEIGHTS_FILE)
+
+
+def test_input_difference_stays_short() -> None:
+    """A graph of hundreds of inputs (the weightless one, say) gets a short message."""
+    got = {"x", "image0", "image1"} | {f"layer{i}.weight" for i in range(500)}
+    msg = _input_difference(got, {"x", "image0", "image1"})
+    assert msg.startswith("500 other inputs: 'layer0.weight', 'layer1.weight', 'layer10.weight', ...")
+    assert len(msg) < 200
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -155,7 +179,9 @@ def test_cli_pair_bad_graphs(tmp_path: Path, pair_args: list[str]) -> None:
     _assert_cli_error(run_cli("pair", *pair_args, "--onnx", tmp_path / "missing.onnx"), 2, "ONNX file not found")
     _assert_cli_error(run_cli("pair", *pair_args, "--onnx", corrupt), 2, "cannot load ONNX graph")
     _assert_cli_error(run_cli("pair", *pair_args, "--onnx", foreign), 2, "input 'x'", "export-onnx")
-    _assert_cli_error(run_cli("pair", *pair_args), 2, "--onnx")
+    _assert_cli_error(run_cli("pair", *pair_args, "--onnx", WEIGHTLESS_GRAPH), 2, "is weightless", "--weights")
+    _assert_cli_error(run_cli("pair", *pair_args, "--onnx", foreign, "--weights", tmp_path / "none.safetensors"),
+                      2, "weights file not found")
 
 
 def test_cli_export_bad_arguments(tmp_path: Path) -> None:
@@ -190,3 +216,15 @@ def test_export_rejects_bad_requests_before_loading(tmp_path: Path) -> None:
         export_onnx("default", tmp_path / "g.onnx", opset=30)
     with pytest.raises(VsmatchError):
         export_onnx(tmp_path / "missing.safetensors", tmp_path / "g.onnx")
+
+
+def test_cli_pair_backend_onnx_without_a_graph(pair_args: list[str], tmp_path: Path) -> None:
+    """--backend onnx alone runs the shipped weightless graph with the default weights: the
+    pose of --backend auto, which runs the same graph."""
+    poses = []
+    for backend in ("onnx", "auto"):
+        args = [a if a != "onnx" else backend for a in pair_args]
+        r = run_cli("pair", *args, "--json", tmp_path / f"{backend}.json")
+        assert r.returncode == 0, r.stderr
+        poses.append(np.array(json.loads((tmp_path / f"{backend}.json").read_text())["R"]))
+    np.testing.assert_allclose(poses[0], poses[1], atol=1e-9)

@@ -48,7 +48,8 @@ def network_options(command=None, *, backend: str = "torch"):
                      help="auto: onnxruntime for float32 .safetensors weights on the CPU when "
                           "the weightless graph fits them (no torch import), else torch."),
         click.option("--onnx", "onnx_file", type=click.Path(path_type=Path), default=None,
-                     help="ONNX graph for --backend onnx."),
+                     help="ONNX graph for --backend onnx (default: the shipped weightless "
+                          "graph, filled with --weights)."),
         click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu",
                      show_default=True),
     )):
@@ -104,10 +105,10 @@ def check_network_files(method: str | None, weights: str, backend: str, onnx_fil
     if precision == "bf16":
         raise InputError("--precision bf16 is for the torch backend; the ONNX graph runs in float32")
     path = onnx_file if onnx_file is not None else (weights if str(weights).endswith(".onnx") else None)
-    if path is None:
-        raise WeightsError("the onnx backend needs an ONNX file: pass --onnx FILE")
-    if not Path(path).is_file():
+    if path is not None and not Path(path).is_file():
         raise WeightsError(f"ONNX file not found: {path}")
+    if weights != "default" and not str(weights).endswith(".onnx") and not Path(weights).is_file():
+        raise WeightsError(f"weights file not found: {weights}")  # they fill a weightless graph
 
 
 def check_image_files(*paths: Path) -> None:

@@ -72,8 +72,10 @@ def get_pruner(backend: str = "auto", weights: str = "default", device: str = "c
 
     backend "torch": ``TorchPruner(weights, device, precision=precision)`` with weights
     "default" (the shipped file) or a path (precision: ``vsmatch.runtime.precision``).
-    backend "onnx": ``OnnxPruner(path)`` with path = ``onnx``, or ``weights`` when that names a
-    ``.onnx`` file; it runs the float32 graph ("auto" and "fp32"; "bf16" is refused).
+    backend "onnx": ``OnnxPruner(onnx)``, or ``OnnxPruner(weights)`` when that names a ``.onnx``
+    file; with no graph given, the shipped weightless graph filled with ``weights`` (as "auto"
+    runs it, but an unfitting file is an error, not a fall-back to torch); a weightless graph
+    given with a weights file is filled with it.  It runs in float32 ("bf16" is refused).
     backend "auto": :func:`choose_backend`; ``.safetensors`` weights chosen for onnx run as
     ``OnnxPruner(WEIGHTLESS_GRAPH, weights=...)``, and under torch when they do not fit it.
     """
@@ -108,8 +110,10 @@ def _make(backend: str, weights: str, device: str, onnx: str | None, precision: 
         return cls(weights=weights, device=device, precision=precision)
     if precision == "bf16":
         raise InputError("--precision bf16 is for the torch backend; the ONNX graph runs in float32")
-    path = onnx if onnx is not None else (weights if str(weights).endswith(".onnx") else None)
-    if path is None:
-        raise WeightsError("the onnx backend needs an ONNX file: pass --onnx FILE")
     cls = _load("vsmatch.runtime.onnx_backend", "OnnxPruner")
-    return cls(path)
+    if str(weights).endswith(".onnx") and onnx is None:
+        return cls(weights)
+    if onnx is None:  # no graph given: the shipped weightless graph, filled with these weights
+        return cls(WEIGHTLESS_GRAPH, weights=DEFAULT_WEIGHTS_FILE if str(weights) == "default" else weights)
+    # A graph and a weights file: the graph must be weightless (fill_weightless says so if not).
+    return cls(onnx, weights=None if str(weights) in ("default", str(onnx)) else weights)

@@ -90,6 +90,9 @@ def fill_weightless(graph: str | os.PathLike, weights: str | os.PathLike) -> byt
     except Exception as exc:
         raise WeightsError(f"cannot load ONNX graph {graph}: {_first_line(exc)}") from None
     meta = {p.key: p.value for p in model.metadata_props}
+    if meta.get("weightless") != "1":
+        raise WeightsError(f"ONNX graph {graph} holds its own weights, so {weights} cannot fill it "
+                           "(give one of the two, or export the graph with --weightless)")
     try:
         fh_ctx = safe_open(str(weights), framework="np")
     except Exception as exc:
@@ -122,6 +125,18 @@ def fill_weightless(graph: str | os.PathLike, weights: str | os.PathLike) -> byt
     meta.pop("weightless", None)
     onnx.helper.set_model_props(model, meta)
     return model.SerializeToString()
+
+
+def _input_difference(got: set[str], want: set[str]) -> str:
+    """'no input 'x'; 2 other inputs: 'a', 'b'' -- short even for a graph of 500 inputs."""
+    parts = []
+    missing, extra = sorted(want - got), sorted(got - want)
+    if missing:
+        parts.append("no input " + ", ".join(map(repr, missing)))
+    if extra:
+        shown = ", ".join(map(repr, extra[:3])) + (", ..." if len(extra) > 3 else "")
+        parts.append(f"{len(extra)} other input{'s' if len(extra) > 1 else ''}: {shown}")
+    return "; ".join(parts) + f" (expected {', '.join(map(repr, sorted(want)))})"
 
 
 def _first_line(exc: BaseException) -> str:
@@ -172,7 +187,12 @@ class OnnxPruner:
         self.metadata: dict[str, str] = dict(self.session.get_modelmeta().custom_metadata_map)
         self.side_inputs: tuple[str, ...] = tuple(
             n for n in self.metadata.get("side_inputs", "").split(",") if n)
-        self._check_signature()
+        try:
+            self._check_signature()
+        except WeightsError:
+            if cached is not None:  # keep no optimised copy of a graph that cannot run
+                cached.unlink(missing_ok=True)
+            raise
         self.min_points = int(self.metadata.get("min_points", MIN_POINTS))
         self.precision, self.precision_reason = "fp32", "the ONNX graph runs in float32"
         # The exported weights (export metadata); the confidence model's network coefficients
@@ -232,12 +252,14 @@ class OnnxPruner:
         fmt = self.metadata.get("vsmatch_format")
         if fmt is not None and fmt != FORMAT:
             raise WeightsError(f"ONNX graph {p} is a {fmt!r} graph, not a vsmatch pruner ({FORMAT})")
+        if self.metadata.get("weightless") == "1":
+            raise WeightsError(f"ONNX graph {p} is weightless (its parameters are inputs): run it with "
+                               "the weights to fill it, --weights FILE.safetensors")
         got = {i.name: i for i in self.session.get_inputs()}
         if set(got) != set(GRAPH_INPUTS):
-            raise WeightsError(
-                f"ONNX graph {p} does not fit the vsmatch pruner: inputs {sorted(got)}, "
-                f"expected {sorted(GRAPH_INPUTS)} (export it with vsmatch export-onnx)"
-            )
+            raise WeightsError(f"ONNX graph {p} does not fit the vsmatch pruner: "
+                               f"{_input_difference(set(got), set(GRAPH_INPUTS))} (export it with "
+                               "vsmatch export-onnx)")
         for name, (dtype, shape) in GRAPH_INPUTS.items():
             if name == "x":
                 shape = (1, None, 4 + len(self.side_inputs))
