@@ -343,3 +343,33 @@ def test_fit_on_eval_reports_ranks_and_calibrates_held_out_rows(tmp_path):
     md = cf.markdown({"held_out": cf.table(held, p), "leave_one_source_out": [],
                       "referee_held_out": ref})
     assert "| src | given | default |" in md and "referee" in md
+
+
+def test_fit_takes_the_same_pairs_at_a_smaller_size(tmp_path, capsys):
+    """``fit --also DIR``: those reports' rows join the fit under SOURCE@SIZE, the left-out
+    source is left out at every size, and the held-out table keeps the sizes apart."""
+    from vsmatch.training import confidence_fit as cf
+
+    rng = np.random.default_rng(5)
+    base, small = tmp_path / "tables", tmp_path / "tables_320"
+    for folder, n in ((base, 120), (small, 80)):
+        folder.mkdir()
+        for side in ("train", "val"):
+            for mode in ("gt", "estimated"):
+                p = folder / f"kitti_{side}_{mode}.json"
+                _fake_report(p, rng, n, mode)
+                if folder is small:
+                    rep = json.loads(p.read_text())
+                    rep["settings"]["max_size"] = 320
+                    p.write_text(json.dumps(rep))
+    rows = cf.rows_from_reports(sorted(small.glob("*.json")), tag_size=True)
+    assert set(rows.source) == {"kitti@320"}
+    both = cf.rows_from_reports(sorted(base.glob("*.json"))).join(rows)
+    assert cf.of_source(both, "kitti").all() and not cf.of_source(both, "strecha").any()
+    md = tmp_path / "fit.md"
+    assert cf.main(["fit", str(base), "--also", str(small), "--markdown", str(md)]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["rows"]["train"] == len(both.where(both.side == "train"))
+    assert {r["source"] for r in result["held_out"]} == {"kitti", "all"}
+    assert {r["source"] for r in result["held_out_smaller"]} == {"kitti@320", "all"}
+    assert "kitti@320" in md.read_text() and "320" in result["coefficients"]["fitted_on"]

@@ -62,8 +62,9 @@ def report_name(source: str, side: str, mode: str) -> str:
 
 def build_tables(data: Path, out: Path, cache_dir: str | None, methods=METHODS, modes=MODES,
                  threads: int = 1, sides: tuple[str, ...] = ("train", "val"),
-                 sources: tuple[str, ...] | None = None) -> list[Path]:
-    """One eval report per (source, side, mode) under ``out``; existing ones are kept."""
+                 sources: tuple[str, ...] | None = None, max_size: int | None = None) -> list[Path]:
+    """One eval report per (source, side, mode) under ``out``; existing ones are kept.
+    ``max_size``: SIFT's longer side (default: the pipeline's), e.g. smaller for few matches."""
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for (source, side), (folder, inc, exc, every) in TABLES.items():
@@ -76,8 +77,10 @@ def build_tables(data: Path, out: Path, cache_dir: str | None, methods=METHODS, 
             written.append(path)
             if path.is_file():
                 continue
+            sized = {} if max_size is None else {"max_size": int(max_size)}
             settings = EvalSettings(methods=list(methods), cache_dir=cache_dir, intrinsics=mode,
-                                    threads=threads, dist=resolve_distortion(pairs_file, root, None))
+                                    threads=threads, dist=resolve_distortion(pairs_file, root, None),
+                                    **sized)
             records = run_eval(pairs, root, settings, progress=False)
             meta = {"pairs_file": str(pairs_file), "root": str(root),
                     "selection": {"include": inc, "exclude": exc, "every": every}}
@@ -110,11 +113,18 @@ class Rows:
     def __len__(self) -> int:
         return len(self.label)
 
+    def join(self, other: "Rows") -> "Rows":
+        return Rows(self.stats + other.stats, *(np.concatenate([getattr(self, k), getattr(other, k)])
+                                                for k in ("label", "error", "source", "side", "mode",
+                                                          "method", "pair")))
 
-def rows_from_reports(paths: list[Path], source: str | None = None, side: str | None = None) -> Rows:
+
+def rows_from_reports(paths: list[Path], source: str | None = None, side: str | None = None,
+                      tag_size: bool = False) -> Rows:
     """Rows of eval reports (written by ``tables`` or ``vsmatch eval --json``). A method that
     failed has no pose and no confidence: it is not a row. ``source``/``side`` label reports
-    whose name does not say them."""
+    whose name does not say them; ``tag_size`` names the source ``SOURCE@S`` after the SIFT
+    size S of the report (the ``--also`` tables: the same pairs at a smaller size)."""
     cols: dict[str, list] = {k: [] for k in ("stats", "label", "error", "source", "side", "mode",
                                               "method", "pair")}
     for p in paths:
@@ -124,6 +134,8 @@ def rows_from_reports(paths: list[Path], source: str | None = None, side: str | 
         src = source or (parts[0] if len(parts) == 3 else stem)
         sd = side or (parts[1] if len(parts) == 3 else "unseen")
         mode = rep["settings"].get("intrinsics", "gt")
+        if tag_size:
+            src = f"{src}@{rep['settings'].get('max_size')}"
         for rec in rep["pairs"]:
             for m, o in rec["methods"].items():
                 if o.get("confidence_stats") is None or o.get("err_R") is None:
@@ -139,6 +151,11 @@ def rows_from_reports(paths: list[Path], source: str | None = None, side: str | 
                 cols["pair"].append(f"{rec['name0']} {rec['name1']}")
     return Rows(cols["stats"], np.array(cols["label"], bool), np.array(cols["error"], float),
                 *(np.array(cols[k], dtype=object) for k in ("source", "side", "mode", "method", "pair")))
+
+
+def of_source(rows: Rows, src: str) -> np.ndarray:
+    """The rows of ``src`` at any size (``SOURCE`` and ``SOURCE@S``)."""
+    return np.array([str(s).split("@")[0] == src for s in rows.source], bool)
 
 
 def is_network(method: np.ndarray) -> np.ndarray:
@@ -200,7 +217,7 @@ def predict_rows(model: confidence.ConfidenceModel, rows: Rows, weights_sha256: 
 def choose_l2(train: Rows, held: Rows, sha: str) -> tuple[float, float, dict]:
     """The penalties with the lowest held-out log loss, each model on its own rows."""
     scores: dict[str, dict[float, float]] = {"network": {}, "agnostic": {}}
-    net_tr, net_ho = train.where(is_network(train.method)), held.where(is_network(held.method))
+    net_ho = held.where(is_network(held.method))
     for l2 in L2_GRID:
         m = fit_pair(train, l2, l2, sha)
         f = confidence.FEATURES
@@ -279,6 +296,9 @@ def markdown(result: dict[str, Any]) -> str:
         out.append("")
 
     cal("Held out (fitted on the training side)", result["held_out"], "source")
+    if "held_out_smaller" in result:
+        cal("Held out, the same pairs at smaller SIFT sizes (SOURCE@max-size)",
+            result["held_out_smaller"], "source")
     cal("Leave one source out (fitted on the training side without it, scored on all its "
         "pairs)", result["leave_one_source_out"], "left_out")
     if "unseen" in result:
@@ -302,12 +322,16 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--cache-dir", default=None)
     t.add_argument("--side", choices=("train", "val"), default=None, help="only this side")
     t.add_argument("--source", default=None, help="only this source")
+    t.add_argument("--max-size", type=int, default=None, help="SIFT's longer side (default: the pipeline's)")
     f = sub.add_parser("fit")
     f.add_argument("out", type=Path)
     f.add_argument("--write", type=Path, default=None, help="the coefficients file to write")
     f.add_argument("--unseen", type=Path, nargs="*", default=[],
                    help="eval reports of pairs never used, scored (never fitted on)")
     f.add_argument("--markdown", type=Path, default=None, help="write the tables as Markdown")
+    f.add_argument("--also", type=Path, nargs="*", default=[],
+                   help="more tables folders (the same pairs at a smaller --max-size): their "
+                        "training side joins the fit, their held-out side the choice of the penalty")
     a = ap.parse_args(argv)
     if a.cmd == "tables":
         import torch  # (here: the fit itself needs no torch)
@@ -315,26 +339,34 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(1)  # one core: the budget of the feature computation
         cv2.setNumThreads(1)
         build_tables(a.data, a.out, a.cache_dir, sides=(a.side,) if a.side else ("train", "val"),
-                     sources=(a.source,) if a.source else None)
+                     sources=(a.source,) if a.source else None, max_size=a.max_size)
         return 0
     sha = weights_digest(DEFAULT_WEIGHTS_FILE)
     rows = rows_from_reports(sorted(a.out.glob("*_*_*.json")))
+    for folder in a.also:
+        rows = rows.join(rows_from_reports(sorted(folder.glob("*_*_*.json")), tag_size=True))
     train, held = rows.where(rows.side == "train"), rows.where(rows.side == "val")
     l2n, l2a, scores = choose_l2(train, held, sha)
     meta = {"fitted_on": "the training side of vsmatch.training.split (tables of "
                          "vsmatch.training.confidence_fit), methods " + ", ".join(METHODS)
-                         + ", with and without K", "l2": {"network": l2n, "agnostic": l2a},
+                         + ", with and without K"
+                         + (" (also at SIFT sizes " + ", ".join(sorted({str(s).split("@")[1] for s in
+                            train.source if "@" in str(s)})) + ")" if a.also else ""),
+            "l2": {"network": l2n, "agnostic": l2a},
             "rows": len(train)}
     model = fit_pair(train, l2n, l2a, sha, meta)
     result: dict[str, Any] = {"l2_log_loss": {k: {str(l): v for l, v in d.items()} for k, d in scores.items()},
                               "chosen": {"network": l2n, "agnostic": l2a}, "rows": {
                                   "train": len(train), "held_out": len(held)}}
-    result["held_out"] = table(held, predict_rows(model, held, sha))
+    sized = np.array(["@" in str(x) for x in held.source], bool)
+    result["held_out"] = table(held.where(~sized), predict_rows(model, held.where(~sized), sha))
+    if sized.any():
+        result["held_out_smaller"] = table(held.where(sized), predict_rows(model, held.where(sized), sha))
     loso: list[dict[str, Any]] = []
     sources = [s for s in ("strecha", "kitti", "middlebury_dino", "fox_pseudo_gt")
-               if (train.source == s).any() and (train.source != s).any()]
+               if of_source(train, s).any() and (~of_source(train, s)).any()]
     for src in sources:
-        m = fit_pair(train.where(train.source != src), l2n, l2a, sha)
+        m = fit_pair(train.where(~of_source(train, src)), l2n, l2a, sha)
         test = rows.where((rows.source == src) | ((src == "strecha") & (rows.source == "strecha_full")))
         loso += [r for r in table(test, predict_rows(m, test, sha), by="side") if r["side"] == "all"
                  for r in [dict(r, left_out=src)]]
@@ -343,7 +375,7 @@ def main(argv: list[str] | None = None) -> int:
     result["referee_held_out"] = referee_auc([p for p in reports if "_val_" in p.name], model, sha)
     ref_loso: dict[str, Any] = {}
     for src in sources:
-        m = fit_pair(train.where(train.source != src), l2n, l2a, sha)
+        m = fit_pair(train.where(~of_source(train, src)), l2n, l2a, sha)
         ref_loso.update(referee_auc([p for p in reports if p.name.startswith(src + "_")], m, sha))
     result["referee_leave_one_source_out"] = ref_loso
     if a.unseen:
