@@ -92,13 +92,17 @@ def test_pair_quiet_prints_nothing_but_errors(example_pair: Path, tmp_path: Path
 
 def test_missing_files_are_reported_before_the_network_loads(example_pair: Path,
                                                               tmp_path: Path) -> None:
-    """A missing image, --weights, --onnx or K: exit 2 with torch never imported (the checks
+    """A missing or empty image, --weights, --onnx or K: exit 2 with torch never imported (the checks
     used to wait for the model load: 5-6 s before the one line)."""
     e = example_pair
     i0, i1, K = str(e / "image0.png"), str(e / "image1.png"), str(e / "K.txt")
     missing = str(tmp_path / "missing")
+    (tmp_path / "empty.png").write_bytes(b"")
+    (tmp_path / "folder.png").mkdir()
     cases = [
         ["pair", i0, missing + ".png", "--K", K],
+        ["pair", i0, str(tmp_path / "empty.png"), "--K", K],
+        ["pair", str(tmp_path / "folder.png"), i1, "--K", K],
         ["pair", missing + ".png", i1],
         ["pair", i0, i1, "--K", K, "--weights", missing + ".safetensors"],
         ["pair", i0, i1, "--K", K, "--backend", "onnx", "--onnx", missing + ".onnx"],
@@ -112,7 +116,8 @@ def test_missing_files_are_reported_before_the_network_loads(example_pair: Path,
     assert lines == ["2 False False"] * len(cases), proc.stdout + proc.stderr
     errors = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(errors) == len(cases) and all(ln.startswith("error: ") for ln in errors), proc.stderr
-    for needle, line in zip(("image not found", "image not found", "weights file not found",
+    for needle, line in zip(("image not found", "image file is empty", "image path is not a file",
+                             "image not found", "weights file not found",
                              "ONNX file not found", "intrinsics file not found",
                              "weights file not found", "weights file not found"), errors):
         assert needle in line, line

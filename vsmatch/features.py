@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from vsmatch.errors import FileSystemError, ImageError
+from vsmatch.files import check_image_path
 from vsmatch.runtime.precision import cpu_identity
 
 SIFT_NUM_FEATURES = 2000
@@ -132,15 +133,7 @@ def _scale_to_uint8(a: np.ndarray) -> np.ndarray:
 
 def load_image(path: str | os.PathLike) -> np.ndarray:
     """Read an image file -> (H, W, 3) uint8 RGB (see the module docstring for the policy)."""
-    p = Path(path)
-    if not p.exists():
-        raise ImageError(f"image not found: {p}")
-    if not p.is_file():
-        raise ImageError(f"image path is not a file: {p}")
-    if not os.access(p, os.R_OK):
-        raise ImageError(f"image is not readable (permission denied): {p}")
-    if p.stat().st_size == 0:
-        raise ImageError(f"image file is empty: {p}")
+    p = check_image_path(path)
     data = p.read_bytes()  # once, for both structure checks
     if _is_truncated_jpeg(data):
         # libjpeg decodes such a file with a warning and paints the missing rows grey, which

@@ -4,6 +4,8 @@ Results (.npz, JSON), reports, drawings and COLMAP text files go through
 :func:`write_bytes_atomic`, so a killed run never leaves a half-written file behind (the ONNX
 export and the COLMAP database write their own temp files the same way). ``weights_digest``:
 the SHA-256 that identifies a weights file (export metadata, conversions, precision records).
+``check_image_path``: what can be said of an image file before decoding it (no OpenCV here, so
+the CLI says it before anything heavy loads).
 """
 from __future__ import annotations
 
@@ -13,9 +15,23 @@ import re
 import tempfile
 from pathlib import Path
 
-from vsmatch.errors import FileSystemError
+from vsmatch.errors import FileSystemError, ImageError
 
-__all__ = ["write_bytes_atomic", "current_umask", "user_cache_dir", "weights_digest"]
+__all__ = ["write_bytes_atomic", "current_umask", "user_cache_dir", "weights_digest", "check_image_path"]
+
+
+def check_image_path(path: str | os.PathLike) -> Path:
+    """``path`` as a Path; ImageError unless it is a readable, non-empty file."""
+    p = Path(path)
+    if not p.exists():
+        raise ImageError(f"image not found: {p}")
+    if not p.is_file():
+        raise ImageError(f"image path is not a file: {p}")
+    if not os.access(p, os.R_OK):
+        raise ImageError(f"image is not readable (permission denied): {p}")
+    if p.stat().st_size == 0:
+        raise ImageError(f"image file is empty: {p}")
+    return p
 
 
 def user_cache_dir(sub: str) -> Path | None:

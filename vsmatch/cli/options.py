@@ -9,9 +9,9 @@ from pathlib import Path
 import click
 import numpy as np
 
-from vsmatch.errors import ImageError, InputError, Interrupted, WeightsError
+from vsmatch.errors import InputError, Interrupted, WeightsError
 from vsmatch.features import DEFAULT_MAX_SIZE
-from vsmatch.files import write_bytes_atomic
+from vsmatch.files import check_image_path, write_bytes_atomic
 from vsmatch.methods import DEFAULT_METHOD, parse_method
 
 
@@ -112,10 +112,10 @@ def check_network_files(method: str | None, weights: str, backend: str, onnx_fil
 
 
 def check_image_files(*paths: Path) -> None:
-    """Missing images, reported before anything heavy loads (same words as features.load_image)."""
+    """Missing, empty or unreadable images, reported before anything heavy loads (the checks
+    of features.load_image, which says what is wrong with the contents)."""
     for p in paths:
-        if not p.exists():
-            raise ImageError(f"image not found: {p}")
+        check_image_path(p)
 
 
 def precision_option(command):
