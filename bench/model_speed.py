@@ -16,7 +16,10 @@ this shared machine hits them alike:
 * ``fp32``, ``bf16``: ``TorchPruner`` with that precision (``vsmatch.runtime.precision``); the
   bf16 row also reports how much of the float32 kept set it keeps (the accuracy check's first
   half; the held-out AUC half is ``bench/precision_check.py``).
-* ``onnx``: ``OnnxPruner(--onnx FILE)`` when a graph is given (its own weights; speed only).
+* ``onnx``: ``OnnxPruner(--onnx FILE)`` when a graph is given (its own weights; speed only);
+  ``--onnx shipped`` is what ``--backend auto`` runs for the default weights: the shipped
+  weightless graph filled with the shipped weights (the same architecture as the fixture's,
+  with the two side-input columns).
 
 ``--floor`` adds what bounds any float32 implementation of this network on this CPU: one
 float32 forward is profiled (``torch.profiler``, shapes recorded), every matrix product in it
@@ -153,7 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--official", type=Path, default=None, help="patched official checkout (models/, config.py)")
     ap.add_argument("--weights", type=Path, default=FIXTURE, help="official-format .pth for both models")
-    ap.add_argument("--onnx", type=Path, default=None, help="an exported graph (vsmatch export-onnx)")
+    ap.add_argument("--onnx", default=None,
+                    help="an exported graph (vsmatch export-onnx), or 'shipped': what --backend auto runs")
     ap.add_argument("--sizes", default="2000")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--threads", type=int, default=1)
@@ -174,7 +178,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.onnx is not None:
         from vsmatch.runtime.onnx_backend import OnnxPruner
 
-        runners["onnx"] = OnnxPruner(str(args.onnx), threads=args.threads)
+        if args.onnx == "shipped":
+            from vsmatch.runtime import DEFAULT_WEIGHTS_FILE, WEIGHTLESS_GRAPH
+
+            runners["onnx"] = OnnxPruner(WEIGHTLESS_GRAPH, weights=DEFAULT_WEIGHTS_FILE, threads=args.threads)
+        else:
+            runners["onnx"] = OnnxPruner(args.onnx, threads=args.threads)
     import copy
 
     plain = None if args.no_reference else copy.deepcopy(ours).set_fast(False)
@@ -227,6 +236,10 @@ def main(argv: list[str] | None = None) -> int:
             # ours against the floor of our own products, both from this run (the target)
             row["floor"]["fp32_over_floor"] = round(row["wall_ms"]["fp32"] / fl["floor_ms"], 2)
             row["floor"]["fp32_cpu_over_floor_cpu"] = round(row["cpu_ms"]["fp32"] / fl["floor_cpu_ms"], 2)
+            for k in ("bf16", "onnx"):
+                if k in row["wall_ms"]:
+                    row["floor"][f"{k}_over_floor"] = round(row["wall_ms"][k] / fl["floor_ms"], 2)
+                    row["floor"][f"{k}_cpu_over_floor_cpu"] = round(row["cpu_ms"][k] / fl["floor_cpu_ms"], 2)
             if "official" in row["wall_ms"]:
                 for k in ("floor_ms", "floor_at_peak_ms"):
                     row["floor"][f"official_over_{k[:-3]}"] = round(row["wall_ms"]["official"] / fl[k], 2)
@@ -245,8 +258,10 @@ def main(argv: list[str] | None = None) -> int:
                   f"{fl['gemm_gflop']:.2f} GFLOP at {fl['gemm_gflops_per_s']:.0f} GFLOP/s alone, "
                   f"+ {fl['conv_ms']:.1f} ms of convolutions); at the {fl['peak_gflops_per_s']:.0f} "
                   f"GFLOP/s of a 2048^3 product: {fl['floor_at_peak_ms']:.1f} ms")
-            print(f"  fp32 / floor: {fl['fp32_over_floor']:.2f}x in wall time, "
-                  f"{fl['fp32_cpu_over_floor_cpu']:.2f}x in CPU time ({fl['floor_cpu_ms']:.1f} ms)")
+            for k in ("fp32", "bf16", "onnx"):
+                if f"{k}_over_floor" in fl:
+                    print(f"  {k} / floor: {fl[f'{k}_over_floor']:.2f}x in wall time, "
+                          f"{fl[f'{k}_cpu_over_floor_cpu']:.2f}x in CPU time ({fl['floor_cpu_ms']:.1f} ms)")
             if "official_over_floor" in fl:
                 print(f"  official / floor: {fl['official_over_floor']:.2f}x (at peak "
                       f"{fl['official_over_floor_at_peak']:.2f}x): the most any float32 implementation "

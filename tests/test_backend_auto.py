@@ -59,6 +59,15 @@ def _reconfigured(tmp_path: Path, **change) -> Path:
     return out
 
 
+def test_threads_reach_the_onnxruntime_session() -> None:
+    """batch and eval fix the network's threads per pair (results then do not depend on
+    --workers); under onnxruntime that is the session's intra-op thread count."""
+    for backend in ("auto", "onnx"):
+        pruner = get_pruner(backend, threads=1)
+        assert pruner.backend == "onnx"
+        assert pruner.session.get_session_options().intra_op_num_threads == 1
+
+
 def test_weights_of_another_configuration_fall_back_to_torch(tmp_path: Path) -> None:
     other = _reconfigured(tmp_path, point_scale="extent")
     with pytest.raises(Exception, match="another configuration"):

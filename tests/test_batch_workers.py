@@ -10,7 +10,7 @@ import pytest
 
 from test_batch import kitti_folder
 from test_batch_resume import assert_same, results, summary
-from vsmatch.batch import BatchSettings, run_batch
+from vsmatch.batch import PAIR_THREADS, BatchSettings, run_batch
 from vsmatch.errors import IntrinsicsError, VsmatchError
 from vsmatch.parallel import WorkerPool
 
@@ -84,6 +84,8 @@ def test_model_loaded_once_for_the_whole_run(shared_data: Path, tmp_path: Path,
                     settings=BatchSettings(method="vsformer+magsac", weights="w.safetensors"))
     assert rep.num_failed == 0 and len(rep.records) == 6
     assert len(loads) == 1 and loads[0]["weights"] == "w.safetensors"
+    # onnxruntime where it fits (as pair), with the network's threads fixed per pair
+    assert loads[0]["backend"] == "auto" and loads[0]["threads"] == PAIR_THREADS
     assert _CountingPruner.calls == 6
 
 

@@ -296,12 +296,14 @@ def test_network_methods_run_through_the_pruner(shared_data: Path) -> None:
         run_eval(pairs, root, EvalSettings(methods=methods), pruner=_ClassicPruner(), workers=2)
 
 
-def test_network_results_do_not_depend_on_workers(shared_data: Path) -> None:
+@pytest.mark.parametrize("backend", ["torch", "onnx"])
+def test_network_results_do_not_depend_on_workers(shared_data: Path, backend: str) -> None:
     """The shipped network on two KITTI pairs: 2 worker processes give the 1-process numbers
-    exactly (the torch thread count is fixed by settings.threads, not by the worker count)."""
+    exactly (torch's or onnxruntime's thread count is fixed by settings.threads, not by the
+    worker count)."""
     root = shared_data / "kitti"
     pairs = read_pairs(root / "pairs_gt.txt")[:2]
-    settings = EvalSettings(methods=["vsformer", "vsformer+magsac"])
+    settings = EvalSettings(methods=["vsformer", "vsformer+magsac"], backend=backend)
     one = run_eval(pairs, root, settings, workers=1, progress=False)
     two = run_eval(pairs, root, settings, workers=2, progress=False)
     for a, b in zip(one, two):

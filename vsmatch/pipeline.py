@@ -82,13 +82,14 @@ _PRUNERS: dict[tuple, Any] = {}
 
 
 def default_pruner(backend: str = "auto", weights: str = "default", device: str = "cpu",
-                   onnx: str | None = None, precision: str = "auto"):
+                   onnx: str | None = None, precision: str = "auto", threads: int | None = None):
     """One pruner per configuration per process (loading weights is not free).
-    precision: "auto", "fp32" or "bf16" (``vsmatch.runtime.precision``)."""
-    key = (backend, str(weights), device, onnx, precision)
+    precision: "auto", "fp32" or "bf16" (``vsmatch.runtime.precision``); threads: onnxruntime's
+    (``vsmatch.runtime.get_pruner``)."""
+    key = (backend, str(weights), device, onnx, precision, threads)
     if key not in _PRUNERS:
         _PRUNERS[key] = runtime.get_pruner(backend=backend, weights=weights, device=device, onnx=onnx,
-                                           precision=precision)
+                                           precision=precision, threads=threads)
     return _PRUNERS[key]
 
 

@@ -55,12 +55,12 @@ from vsmatch.batch.results import (
 )
 from vsmatch.batch.run import RUN_VERSION, run_batch
 from vsmatch.batch.settings import BatchSettings
-from vsmatch.batch.stages import PAIR_TORCH_THREADS, BatchWorker, WorkerConfig
+from vsmatch.batch.stages import PAIR_THREADS, BatchWorker, WorkerConfig
 from vsmatch.batch.summary import CSV_COLUMNS, SUMMARY_VERSION, BatchReport, render_summary, write_summary
 
 __all__ = [
     "BatchPair", "BatchReport", "BatchSettings", "BatchWorker", "CSV_COLUMNS", "IMAGE_EXTENSIONS",
-    "Intrinsics", "Layout", "PAIR_TORCH_THREADS", "RESULT_KEYS", "RUN_VERSION", "SUMMARY_VERSION",
+    "Intrinsics", "Layout", "PAIR_THREADS", "RESULT_KEYS", "RUN_VERSION", "SUMMARY_VERSION",
     "WorkerConfig", "build_pairs", "camera_signature", "file_stamp", "list_images", "make_pairs",
     "parse_pairing", "read_existing", "render_summary", "resolve_intrinsics", "result_arrays",
     "result_stems", "run_batch", "superglue_matches", "write_failure", "write_summary",

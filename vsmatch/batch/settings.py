@@ -16,7 +16,7 @@ class BatchSettings:
 
     method: str = ""
     weights: str = "default"
-    backend: str = "torch"
+    backend: str = "auto"
     device: str = "cpu"
     onnx: str | None = None
     threshold: float = 1.0

@@ -29,11 +29,12 @@ from vsmatch.batch.settings import BatchSettings
 from vsmatch.errors import as_known, one_line, out_of_space
 from vsmatch.features import FeatureCache
 from vsmatch.parallel import worker_state
-from vsmatch.pipeline import TwoViewEstimator, is_vsformer
+from vsmatch.pipeline import TwoViewEstimator, default_pruner, is_vsformer
 from vsmatch.threads import fixed_torch_threads
 
-#: torch threads for a pair in every process, whatever --workers is (see fixed_torch_threads).
-PAIR_TORCH_THREADS = 1
+#: The network's threads for a pair in every process, whatever --workers is: torch's are set
+#: per task (fixed_torch_threads), onnxruntime's when the worker's session is made.
+PAIR_THREADS = 1
 
 
 @dataclass
@@ -67,13 +68,14 @@ class BatchWorker:
         # A small memory LRU on top of the disk cache: consecutive pairs share images.
         self.cache = FeatureCache(cfg.cache_dir, num_features=s.num_features, max_items=32,
                                   max_size=s.max_size)
+        # The model is loaded now, once per worker (bad weights fail here).
+        pruner = (default_pruner(s.backend, s.weights, s.device, s.onnx, s.precision, threads=PAIR_THREADS)
+                  if is_vsformer(s.method) else None)
         self.est = TwoViewEstimator(method=s.method, weights=s.weights, backend=s.backend,
                                     device=s.device, threshold=s.threshold, prob=s.prob,
                                     max_iters=s.max_iters, onnx=s.onnx,
                                     num_features=s.num_features, cache=self.cache,
-                                    precision=s.precision)
-        if is_vsformer(s.method):
-            _ = self.est.pruner  # load the model now, once per worker; bad weights fail here
+                                    precision=s.precision, pruner=pruner)
 
     def extract(self, name: str) -> tuple[str, tuple[str, str] | None, Any]:
         """The feature stage of one image: its features into the cache ->
@@ -134,7 +136,7 @@ def run_task(item: tuple[str, Any]) -> tuple[str, Any]:
     assert isinstance(worker, BatchWorker), "batch worker not initialised"
     if kind == "image":
         return kind, worker.extract(arg)
-    with fixed_torch_threads(PAIR_TORCH_THREADS):
+    with fixed_torch_threads(PAIR_THREADS):
         if kind == "focal":
             return kind, worker.focal(arg)
         return kind, worker.run_pair(arg)

@@ -33,9 +33,11 @@ def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
 def network_options(command=None, *, backend: str = "torch"):
     """The options that choose the network and where it runs (pair, batch, eval, reconstruct).
 
-    ``backend``: the default of --backend. ``pair`` defaults to auto (one pose per process: not
-    importing torch is most of its start, vsmatch.runtime.choose_backend); batch and eval keep
-    torch, whose thread count their workers fix so that results do not depend on --workers.
+    ``backend``: the default of --backend. ``pair``, ``batch`` and ``reconstruct`` default to
+    auto (vsmatch.runtime.choose_backend: onnxruntime, which starts without importing torch and
+    runs the forward faster on the CPU); ``eval`` keeps torch, the backend its reference figures
+    were measured with.  batch and eval fix the network's threads per pair so that results do
+    not depend on --workers.
     """
     if command is None:
         return lambda cmd: network_options(cmd, backend=backend)

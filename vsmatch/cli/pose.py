@@ -165,7 +165,7 @@ def print_result(res, errors: dict | None) -> None:
 @click.option("--threshold", default=1.0, show_default=True, type=float,
               help="Inlier threshold in pixels.")
 @ransac_options
-@network_options
+@network_options(backend="auto")
 @click.option("--workers", default=1, show_default=True, type=int,
               help="Processes running pairs in parallel (each loads the model once).")
 @click.option("--dask", "dask_address", default=None, metavar="ADDRESS",
@@ -255,7 +255,7 @@ def batch(source: Path, out_dir: Path, pairs_file: Path | None, root: Path | Non
 @method_option
 @click.option("--threshold", default=1.0, show_default=True, type=float,
               help="Inlier threshold in pixels.")
-@network_options
+@network_options(backend="auto")
 @click.option("--mapper", type=click.Choice(["incremental", "global"]), default="incremental",
               show_default=True, help="pycolmap's incremental mapper, or its global one (GLOMAP).")
 @click.option("--min-inliers", default=colmap.MIN_NUM_INLIERS, show_default=True, type=int,

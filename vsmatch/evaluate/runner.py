@@ -93,10 +93,10 @@ class EvalSettings:
     onnx: str | None = None  # ONNX graph for backend "onnx"
     threshold: float = 1.0
     dist: list[float] | None = None  # OpenCV distortion shared by all images of the folder
-    # torch intra-op threads of every process that runs the network. The network's float32
-    # reductions (and so its E) change in the last digits with the thread count, so it is
-    # fixed here, independent of the number of workers: --workers N then gives exactly the
-    # --workers 1 numbers. Classic methods and SIFT do not depend on it.
+    # The network's intra-op threads (torch's or onnxruntime's) in every process that runs it.
+    # Its float32 reductions (and so its E) change in the last digits with the thread count,
+    # so it is fixed here, independent of the number of workers: --workers N then gives
+    # exactly the --workers 1 numbers. Classic methods and SIFT do not depend on it.
     threads: int = 1
     cache_dir: str | None = None  # FeatureCache's on-disk cache (None: in memory only)
     max_size: int = DEFAULT_MAX_SIZE  # longer side SIFT runs at (features.detect; 0 = full)
@@ -121,7 +121,7 @@ class PairEvaluator:
             # Loaded once per process (default_pruner memoises per configuration).
             self.pruner = default_pruner(backend=settings.backend, weights=settings.weights,
                                          device=settings.device, onnx=settings.onnx,
-                                         precision=settings.precision)
+                                         precision=settings.precision, threads=settings.threads)
 
     def __call__(self, pair: PairInfo) -> dict[str, Any]:
         # (run_eval has checked that every pair has GT and rot0 = rot1 = 0)

@@ -67,7 +67,7 @@ def choose_backend(weights: str = "default", device: str = "cpu", onnx: str | No
 
 
 def get_pruner(backend: str = "auto", weights: str = "default", device: str = "cpu",
-               onnx: str | None = None, precision: str = "auto") -> Pruner:
+               onnx: str | None = None, precision: str = "auto", threads: int | None = None) -> Pruner:
     """A ready pruner; ``pruner.backend`` and ``pruner.backend_reason`` say what runs and why.
 
     backend "torch": ``TorchPruner(weights, device, precision=precision)`` with weights
@@ -78,6 +78,9 @@ def get_pruner(backend: str = "auto", weights: str = "default", device: str = "c
     given with a weights file is filled with it.  It runs in float32 ("bf16" is refused).
     backend "auto": :func:`choose_backend`; ``.safetensors`` weights chosen for onnx run as
     ``OnnxPruner(WEIGHTLESS_GRAPH, weights=...)``, and under torch when they do not fit it.
+    threads: onnxruntime's intra-op threads (None: its default, one per physical core); torch's
+    are the process's (``torch.set_num_threads``, which batch and eval fix per call).  Both
+    backends' float32 sums change in the last digits with the thread count.
     """
     if precision not in PRECISIONS:
         raise VsmatchError(f"unknown precision {precision!r}; choose from {', '.join(PRECISIONS)}")
@@ -91,7 +94,7 @@ def get_pruner(backend: str = "auto", weights: str = "default", device: str = "c
         if backend == "onnx" and onnx is None and not str(weights).endswith(".onnx"):
             path = DEFAULT_WEIGHTS_FILE if str(weights) == "default" else Path(weights)
             try:
-                pruner = OnnxPruner(WEIGHTLESS_GRAPH, weights=path)
+                pruner = OnnxPruner(WEIGHTLESS_GRAPH, weights=path, threads=threads)
             except WeightsError as exc:  # another configuration, or an unusable file
                 backend, reason = "torch", f"the weightless graph does not fit: {exc}"
             except ImportError as exc:  # filling the graph needs the onnx package
@@ -99,12 +102,13 @@ def get_pruner(backend: str = "auto", weights: str = "default", device: str = "c
             else:
                 pruner.backend, pruner.backend_reason = "onnx", reason
                 return pruner
-    pruner = _make(backend, weights, device, onnx, precision)
+    pruner = _make(backend, weights, device, onnx, precision, threads)
     pruner.backend, pruner.backend_reason = backend, reason
     return pruner
 
 
-def _make(backend: str, weights: str, device: str, onnx: str | None, precision: str) -> Pruner:
+def _make(backend: str, weights: str, device: str, onnx: str | None, precision: str,
+          threads: int | None) -> Pruner:
     if backend == "torch":
         cls = _load("vsmatch.runtime.torch_backend", "TorchPruner")
         return cls(weights=weights, device=device, precision=precision)
@@ -112,8 +116,9 @@ def _make(backend: str, weights: str, device: str, onnx: str | None, precision: 
         raise InputError("--precision bf16 is for the torch backend; the ONNX graph runs in float32")
     cls = _load("vsmatch.runtime.onnx_backend", "OnnxPruner")
     if str(weights).endswith(".onnx") and onnx is None:
-        return cls(weights)
+        return cls(weights, threads=threads)
     if onnx is None:  # no graph given: the shipped weightless graph, filled with these weights
-        return cls(WEIGHTLESS_GRAPH, weights=DEFAULT_WEIGHTS_FILE if str(weights) == "default" else weights)
+        return cls(WEIGHTLESS_GRAPH, weights=DEFAULT_WEIGHTS_FILE if str(weights) == "default" else weights,
+                   threads=threads)
     # A graph and a weights file: the graph must be weightless (fill_weightless says so if not).
-    return cls(onnx, weights=None if str(weights) in ("default", str(onnx)) else weights)
+    return cls(onnx, weights=None if str(weights) in ("default", str(onnx)) else weights, threads=threads)
