@@ -124,6 +124,35 @@ def test_missing_files_are_reported_before_the_network_loads(example_pair: Path,
     assert not (tmp_path / "b").exists()
 
 
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc (a folder no file can be created in)")
+def test_outputs_that_cannot_be_written_are_reported_first(example_pair: Path, tmp_path: Path) -> None:
+    """An output no file can be created at: one line, exit 2, before the work (an ONNX export
+    used to run for 90 s, a batch ran every pair, before failing on a temp file's name)."""
+    e = example_pair
+    i0, i1, K = str(e / "image0.png"), str(e / "image1.png"), str(e / "K.txt")
+    (tmp_path / "file").write_text("x")
+    cases = [
+        ["export-onnx", "--out", "/proc/vsmatch.onnx"],
+        ["pair", i0, i1, "--K", K, "--json", "/proc/pose.json"],
+        ["eval", str(e / "pose_gt.txt"), "--root", str(e), "--methods", "ratio+poselib",
+         "--json", "/proc/report.json"],
+        ["batch", str(e), "--K", K, "--out", str(tmp_path / "b"), "--colmap", "/proc/db.db"],
+        ["reconstruct", str(e), "--K", K, "--out", "/proc/model"],
+        ["adapt", str(e), "--out", "/proc/adapted"],
+        ["batch", str(e), "--K", K, "--out", str(tmp_path / "file" / "b")],
+    ]
+    proc = run_cli_cases(cases)
+    assert proc.stdout.split("\n")[:-1] == ["2 False False"] * len(cases), proc.stdout + proc.stderr
+    errors = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(errors) == len(cases) and all(ln.startswith("error: ") for ln in errors), proc.stderr
+    for needle, line in zip(("cannot write /proc/vsmatch.onnx", "cannot write /proc/pose.json",
+                             "cannot write /proc/report.json", "cannot write /proc/db.db",
+                             "cannot create /proc/model", "cannot create /proc/adapted",
+                             "is not a folder"), errors):
+        assert needle in line, line
+    assert not (tmp_path / "b").exists()
+
+
 @pytest.mark.parametrize("backend_args", [["--device", "cuda", "--precision", "bf16"]])
 def test_bf16_on_cuda_is_an_option_error(example_pair: Path, backend_args) -> None:
     e = example_pair

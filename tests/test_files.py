@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from vsmatch.errors import VsmatchError
-from vsmatch.files import current_umask, write_bytes_atomic
+from vsmatch.files import check_output_file, check_output_folder, current_umask, write_bytes_atomic
 
 
 def test_umask_is_read_without_changing_it() -> None:
@@ -40,3 +40,16 @@ def test_unwritable_destination_is_one_clear_error(tmp_path: Path) -> None:
     with pytest.raises(VsmatchError, match="cannot write"):
         write_bytes_atomic(target, b"x")  # replacing a non-empty folder fails; nothing is left over
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dir"]
+
+
+def test_output_checks_create_nothing(tmp_path: Path) -> None:
+    assert check_output_file(tmp_path / "a.json") == tmp_path / "a.json"
+    assert check_output_folder(tmp_path / "new" / "deeper") == tmp_path / "new" / "deeper"
+    assert list(tmp_path.iterdir()) == []  # the probes are gone, no folder was made
+    with pytest.raises(VsmatchError, match="output folder does not exist"):
+        check_output_file(tmp_path / "missing" / "a.json")
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(VsmatchError, match="exists and is not a folder"):
+        check_output_folder(tmp_path / "f")
+    with pytest.raises(VsmatchError, match="f is not a folder"):
+        check_output_folder(tmp_path / "f" / "sub")

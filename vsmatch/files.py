@@ -5,7 +5,8 @@ Results (.npz, JSON), reports, drawings and COLMAP text files go through
 export and the COLMAP database write their own temp files the same way). ``weights_digest``:
 the SHA-256 that identifies a weights file (export metadata, conversions, precision records).
 ``check_image_path``: what can be said of an image file before decoding it (no OpenCV here, so
-the CLI says it before anything heavy loads).
+the CLI says it before anything heavy loads); ``check_output_file``: the same for a file to be
+written, so that a long job (an export, an evaluation) does not fail only at its end.
 """
 from __future__ import annotations
 
@@ -15,9 +16,10 @@ import re
 import tempfile
 from pathlib import Path
 
-from vsmatch.errors import FileSystemError, ImageError
+from vsmatch.errors import FileSystemError, ImageError, InputError
 
-__all__ = ["write_bytes_atomic", "current_umask", "user_cache_dir", "weights_digest", "check_image_path"]
+__all__ = ["write_bytes_atomic", "current_umask", "user_cache_dir", "weights_digest", "check_image_path",
+           "check_output_file", "check_output_folder"]
 
 
 def check_image_path(path: str | os.PathLike) -> Path:
@@ -31,6 +33,44 @@ def check_image_path(path: str | os.PathLike) -> Path:
         raise ImageError(f"image is not readable (permission denied): {p}")
     if p.stat().st_size == 0:
         raise ImageError(f"image file is empty: {p}")
+    return p
+
+
+def check_output_file(path: str | os.PathLike) -> Path:
+    """``path`` as a Path; InputError unless its folder exists, FileSystemError unless a file can
+    be created in it (tried with a temp file, removed at once: permission bits alone do not say
+    it, e.g. for root or on a read-only or special file system)."""
+    p = Path(path)
+    folder = p.parent if str(p.parent) else Path(".")
+    if not folder.is_dir():
+        raise InputError(f"output folder does not exist: {folder}")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{p.name}.", suffix=".probe")
+    except OSError as exc:
+        raise FileSystemError(f"cannot write {p}: {exc.strerror or exc}", exc.errno) from None
+    os.close(fd)
+    os.unlink(tmp)
+    return p
+
+
+def check_output_folder(path: str | os.PathLike) -> Path:
+    """``path`` as a Path; InputError unless it is a folder a file can be written in, or can
+    be created as one (nothing is created: the nearest existing folder above it is tried)."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise InputError(f"--out exists and is not a folder: {p}")
+    existing = p
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise InputError(f"cannot create {p}: {existing} is not a folder")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=existing, prefix=".vsmatch.", suffix=".probe")
+    except OSError as exc:
+        raise InputError(f"cannot {'write in' if existing == p else 'create'} {p}: "
+                         f"{exc.strerror or exc}") from None
+    os.close(fd)
+    os.unlink(tmp)
     return p
 
 

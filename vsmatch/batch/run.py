@@ -46,6 +46,7 @@ from vsmatch.batch.stages import WorkerConfig, init_worker, run_task
 from vsmatch.batch.summary import BatchReport, write_summary
 from vsmatch.errors import (FileSystemError, InputError, Interrupted, VsmatchError, as_known,
                              one_line, out_of_space)
+from vsmatch.files import check_output_folder
 from vsmatch.parallel import DaskTarget, open_pool
 
 RUN_VERSION = 1
@@ -81,9 +82,7 @@ class _Lock:
 
 def make_layout(out: str | Path, cache_dir: str | Path | None) -> Layout:
     """OUT's layout, with OUT/pairs and the feature folder created."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out exists and is not a folder: {out}")
+    out = check_output_folder(out)  # one clear line for a file, a read-only place, /proc ...
     layout = Layout(out, Path(cache_dir) if cache_dir is not None else None)
     try:
         layout.pairs.mkdir(parents=True, exist_ok=True)

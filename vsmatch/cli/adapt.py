@@ -12,6 +12,7 @@ from vsmatch.adapt.run import MINUTES
 from vsmatch.cli.app import main
 from vsmatch.cli.options import max_size_option
 from vsmatch.colmap import MIN_NUM_INLIERS
+from vsmatch.files import check_output_folder
 
 
 @main.command("adapt")
@@ -53,6 +54,7 @@ def adapt(photos: Path, out_dir: Path, k_file: Path | None, weights: str, minute
     """
     from rich.console import Console
 
+    check_output_folder(out_dir)
     settings = AdaptSettings(photos=str(photos), k_file=None if k_file is None else str(k_file),
                              weights=weights, holdout=holdout, seed=seed, max_size=max_size,
                              replay=replay, min_inliers=min_inliers, minutes=minutes,

@@ -10,7 +10,7 @@ from vsmatch import evaluate as ev
 from vsmatch.calibration import require_matplotlib
 from vsmatch.cli.app import main
 from vsmatch.cli.options import check_network_files, max_size_option, network_options, precision_option
-from vsmatch.errors import InputError
+from vsmatch.files import check_output_file
 
 
 @main.command("eval")
@@ -59,8 +59,8 @@ def eval(pairs_file: Path, root: Path, methods: str, weights: str, backend: str,
 
     method_list = ev.parse_methods(methods)
     for out_file in (json_out, plot_out):
-        if out_file is not None and not out_file.parent.is_dir():
-            raise InputError(f"output folder does not exist: {out_file.parent}")
+        if out_file is not None:
+            check_output_file(out_file)
     if plot_out is not None:
         require_matplotlib()  # before the run, not after it
     if any(m.startswith("vsformer") for m in method_list):

@@ -16,6 +16,7 @@ from vsmatch.cli.options import (check_image_files, check_network_files, interru
                                  ransac_options, write_json, write_npz)
 from vsmatch.errors import InputError, PartialFailure
 from vsmatch.features import load_image
+from vsmatch.files import check_output_file, check_output_folder
 from vsmatch.geometry import rotation_error_deg, translation_error_deg
 from vsmatch.pipeline import DEFAULT_METHOD, TwoViewEstimator, is_vsformer
 from vsmatch.viz import draw_matches, legend, save_image
@@ -62,8 +63,8 @@ def pair(img1: Path, img2: Path, k_file: Path, k2_file: Path | None, method: str
         raise InputError(f"--threshold must be positive, got {threshold}")
     check_image_files(img1, img2)
     for out in (json_out, npz_out, viz_out):
-        if out is not None and not out.parent.is_dir():
-            raise InputError(f"output folder does not exist: {out.parent}")
+        if out is not None:
+            check_output_file(out)
     check_network_files(method, weights, backend, onnx_file, precision, device)
 
     method = method or DEFAULT_METHOD
@@ -206,6 +207,8 @@ def batch(source: Path, out_dir: Path, pairs_file: Path | None, root: Path | Non
         raise InputError("--sfm-features is for the database: give --colmap DB too")
     if sfm_features is not None and sfm_features < 0:
         raise InputError(f"--sfm-features must be >= 0, got {sfm_features}")
+    if colmap_db is not None:
+        check_output_file(colmap_db)  # before the pairs run, not after them
     check_network_files(method, weights, backend, onnx_file, precision, device)
     settings = vsmatch.batch.BatchSettings(
         method=method or "", weights=weights, backend=backend, device=device,
@@ -286,6 +289,7 @@ def reconstruct(images: Path, out_dir: Path, k_file: Path | None, cameras: Path 
     from rich.console import Console
 
     check_network_files(method, weights, backend, onnx_file, precision, device)
+    check_output_folder(out_dir)
     settings = vsmatch.batch.BatchSettings(
         method=method or "", weights=weights, backend=backend, device=device,
         onnx=str(onnx_file) if onnx_file else None, threshold=threshold,

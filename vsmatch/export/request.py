@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from vsmatch.errors import InputError
+from vsmatch.files import check_output_file
 from vsmatch.runtime.onnx_backend import MIN_POINTS
 
 DEFAULT_OPSET = 18
@@ -19,8 +20,7 @@ def check_request(out: str | Path, opset: int, check_sizes: tuple[int, ...]) -> 
         raise InputError(f"--opset {opset} is not supported; choose {OPSETS.start}..{OPSETS.stop - 1}")
     if out.suffix != ".onnx":
         raise InputError(f"output file must end in .onnx, got {out}")
-    if not out.parent.is_dir():
-        raise InputError(f"output folder does not exist: {out.parent}")
+    check_output_file(out)
     if not check_sizes:
         raise InputError("the export check needs at least one sample size")
     if min(check_sizes) < MIN_POINTS:
