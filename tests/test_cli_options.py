@@ -140,6 +140,9 @@ def test_outputs_that_cannot_be_written_are_reported_first(example_pair: Path, t
         ["reconstruct", str(e), "--K", K, "--out", "/proc/model"],
         ["adapt", str(e), "--out", "/proc/adapted"],
         ["batch", str(e), "--K", K, "--out", str(tmp_path / "file" / "b")],
+        ["dataset", "synth", "--out", "/proc/synth.h5", "--pairs", "2"],
+        ["dataset", "build", str(e / "pose_gt.txt"), "--root", str(e), "--out", "/proc/real.h5"],
+        ["train", "--data", str(e / "pose_gt.txt"), "--out", "/proc/run"],
     ]
     proc = run_cli_cases(cases)
     assert proc.stdout.split("\n")[:-1] == ["2 False False"] * len(cases), proc.stdout + proc.stderr
@@ -148,7 +151,8 @@ def test_outputs_that_cannot_be_written_are_reported_first(example_pair: Path, t
     for needle, line in zip(("cannot write /proc/vsmatch.onnx", "cannot write /proc/pose.json",
                              "cannot write /proc/report.json", "cannot write /proc/db.db",
                              "cannot create /proc/model", "cannot create /proc/adapted",
-                             "is not a folder"), errors):
+                             "is not a folder", "cannot write /proc/synth.h5",
+                             "cannot write /proc/real.h5", "cannot create /proc/run"), errors):
         assert needle in line, line
     assert not (tmp_path / "b").exists()
 

@@ -9,6 +9,7 @@ import click
 
 from vsmatch.cli.app import main
 from vsmatch.cli.options import max_size_option, progress_printer, split_names
+from vsmatch.files import check_output_file, check_output_folder
 from vsmatch.training.build import TRAINING_MAX_SIZE, build_real, build_synth
 from vsmatch.training.split import SHARED_SPLIT
 
@@ -37,6 +38,7 @@ def dataset_build(pairs_file: Path, root: Path, out_file: Path, cameras: Path | 
                   include: str | None, exclude: str | None, cache_dir: Path | None,
                   max_size: int) -> None:
     """Turn a SuperGlue-format pairs file with ground truth into a training cache."""
+    check_output_file(out_file)  # before the features are computed, not after
     path, n, skipped = build_real(pairs_file, root, out_file, cameras, include, exclude,
                                   cache_dir, progress=progress_printer(str(out_file)),
                                   max_size=max_size)
@@ -57,6 +59,7 @@ def dataset_build(pairs_file: Path, root: Path, out_file: Path, cameras: Path | 
                    "of both at 1280x960.")
 def dataset_synth(out_file: Path, num_pairs: int, seed: int, workers: int, style: str) -> None:
     """Render synthetic multi-plane pairs (exact ground truth) into a training cache."""
+    check_output_file(out_file)  # before the pairs are rendered, not after
     path, n = build_synth(out_file, num_pairs, seed, workers, progress=progress_printer(str(out_file)),
                           style=style)
     click.echo(f"wrote {path}: {n} pairs")
@@ -69,6 +72,7 @@ def dataset_synth(out_file: Path, num_pairs: int, seed: int, workers: int, style
 @max_size_option(default=TRAINING_MAX_SIZE)
 def dataset_build_shared(data_root: Path, out_dir: Path, cache_dir: Path | None, max_size: int) -> None:
     """Build the documented train/val split of ../shared/data (vsmatch/training/split.py)."""
+    check_output_folder(out_dir)
     for r in SHARED_SPLIT:
         src = data_root / r.source
         path, n, skipped = build_real(src / "pairs_gt.txt", src, out_dir / r.cache_name,
@@ -147,6 +151,8 @@ def train(data: str, val: str, out_dir: Path, resume: bool, steps: int, batch: i
               point_scale: str, ema: float) -> None:
     """Train VSFormer (single process, or under torchrun for DDP)."""
     from rich.console import Console
+
+    check_output_folder(out_dir)
 
     from vsmatch.training.train import TrainConfig  # imports torch: only this command needs it
     from vsmatch.training.train import train as run_training
