@@ -48,8 +48,12 @@ def test_output_checks_create_nothing(tmp_path: Path) -> None:
     assert list(tmp_path.iterdir()) == []  # the probes are gone, no folder was made
     with pytest.raises(VsmatchError, match="output folder does not exist"):
         check_output_file(tmp_path / "missing" / "a.json")
+    assert check_output_file(tmp_path / "missing" / "a.db", make_parents=True).name == "a.db"
     (tmp_path / "f").write_text("x")
     with pytest.raises(VsmatchError, match="exists and is not a folder"):
         check_output_folder(tmp_path / "f")
     with pytest.raises(VsmatchError, match="f is not a folder"):
         check_output_folder(tmp_path / "f" / "sub")
+    with pytest.raises(VsmatchError, match="f is not a folder"):
+        check_output_file(tmp_path / "f" / "sub" / "a.db", make_parents=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]

@@ -36,20 +36,35 @@ def check_image_path(path: str | os.PathLike) -> Path:
     return p
 
 
-def check_output_file(path: str | os.PathLike) -> Path:
-    """``path`` as a Path; InputError unless its folder exists, FileSystemError unless a file can
-    be created in it (tried with a temp file, removed at once: permission bits alone do not say
-    it, e.g. for root or on a read-only or special file system)."""
-    p = Path(path)
-    folder = p.parent if str(p.parent) else Path(".")
-    if not folder.is_dir():
-        raise InputError(f"output folder does not exist: {folder}")
-    try:
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{p.name}.", suffix=".probe")
-    except OSError as exc:
-        raise FileSystemError(f"cannot write {p}: {exc.strerror or exc}", exc.errno) from None
+def _nearest_folder(p: Path) -> Path:
+    """``p`` or the nearest path above it that exists."""
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def _probe(folder: Path) -> None:
+    """OSError unless a file can be created in ``folder`` (a temp file, removed at once:
+    permission bits alone do not say it, e.g. for root or on a read-only or special file system)."""
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".vsmatch.", suffix=".probe")
     os.close(fd)
     os.unlink(tmp)
+
+
+def check_output_file(path: str | os.PathLike, make_parents: bool = False) -> Path:
+    """``path`` as a Path; InputError unless its folder exists (with ``make_parents``: unless it
+    can be created), FileSystemError unless a file can be created there.  Nothing is created."""
+    p = Path(path)
+    folder = p.parent if str(p.parent) else Path(".")
+    if not make_parents and not folder.is_dir():
+        raise InputError(f"output folder does not exist: {folder}")
+    existing = _nearest_folder(folder)
+    if not existing.is_dir():
+        raise InputError(f"cannot create {folder}: {existing} is not a folder")
+    try:
+        _probe(existing)
+    except OSError as exc:
+        raise FileSystemError(f"cannot write {p}: {exc.strerror or exc}", exc.errno) from None
     return p
 
 
@@ -59,18 +74,14 @@ def check_output_folder(path: str | os.PathLike) -> Path:
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise InputError(f"--out exists and is not a folder: {p}")
-    existing = p
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
+    existing = _nearest_folder(p)
     if not existing.is_dir():
         raise InputError(f"cannot create {p}: {existing} is not a folder")
     try:
-        fd, tmp = tempfile.mkstemp(dir=existing, prefix=".vsmatch.", suffix=".probe")
+        _probe(existing)
     except OSError as exc:
         raise InputError(f"cannot {'write in' if existing == p else 'create'} {p}: "
                          f"{exc.strerror or exc}") from None
-    os.close(fd)
-    os.unlink(tmp)
     return p
 
 

@@ -208,7 +208,7 @@ def batch(source: Path, out_dir: Path, pairs_file: Path | None, root: Path | Non
     if sfm_features is not None and sfm_features < 0:
         raise InputError(f"--sfm-features must be >= 0, got {sfm_features}")
     if colmap_db is not None:
-        check_output_file(colmap_db)  # before the pairs run, not after them
+        check_output_file(colmap_db, make_parents=True)  # before the pairs run, not after them
     check_network_files(method, weights, backend, onnx_file, precision, device)
     settings = vsmatch.batch.BatchSettings(
         method=method or "", weights=weights, backend=backend, device=device,

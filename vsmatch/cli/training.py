@@ -38,7 +38,7 @@ def dataset_build(pairs_file: Path, root: Path, out_file: Path, cameras: Path | 
                   include: str | None, exclude: str | None, cache_dir: Path | None,
                   max_size: int) -> None:
     """Turn a SuperGlue-format pairs file with ground truth into a training cache."""
-    check_output_file(out_file)  # before the features are computed, not after
+    check_output_file(out_file, make_parents=True)  # before the features are computed, not after
     path, n, skipped = build_real(pairs_file, root, out_file, cameras, include, exclude,
                                   cache_dir, progress=progress_printer(str(out_file)),
                                   max_size=max_size)
@@ -59,7 +59,7 @@ def dataset_build(pairs_file: Path, root: Path, out_file: Path, cameras: Path | 
                    "of both at 1280x960.")
 def dataset_synth(out_file: Path, num_pairs: int, seed: int, workers: int, style: str) -> None:
     """Render synthetic multi-plane pairs (exact ground truth) into a training cache."""
-    check_output_file(out_file)  # before the pairs are rendered, not after
+    check_output_file(out_file, make_parents=True)  # before the pairs are rendered, not after
     path, n = build_synth(out_file, num_pairs, seed, workers, progress=progress_printer(str(out_file)),
                           style=style)
     click.echo(f"wrote {path}: {n} pairs")
