@@ -2,7 +2,7 @@
 
     python bench/batch_throughput.py [--images 16] [--window 3] [--method magsac]
                                      [--source DIR] [--K FILE] [--keep DIR] [--no-dask]
-                                     [--rounds 3]
+                                     [--rounds 3] [--backends torch,auto]
 
 On a sequential folder (default: the first ``--images`` KITTI frames of ../shared/data, full
 size, pairing sequential:W):
@@ -19,6 +19,9 @@ size, pairing sequential:W):
    their pairs/s is the scheduling overhead; the overhead per task is measured
    on tasks that do nothing (the round trip driver -> scheduler -> worker -> driver, 2 in
    flight per worker as the batch keeps them). The summaries must agree with the local run's.
+
+4. with ``--backends B1,B2`` and a vsformer ``--method``: ``run_batch --workers 1`` with each
+   network backend, alternated ``--rounds`` times, B1 the baseline (pairs/s and their ratio).
 
 Prints one line per measurement and ends with one JSON line. Wall times on a shared machine
 are noisy: compare figures from the same run only.
@@ -124,6 +127,9 @@ def main() -> None:
     ap.add_argument("--images", type=int, default=16)
     ap.add_argument("--window", type=int, default=3)
     ap.add_argument("--method", default="magsac")
+    ap.add_argument("--backends", default="",
+                    help="with a vsformer --method: compare these network backends (e.g. "
+                         "torch,auto) in --rounds alternated --workers 1 runs")
     ap.add_argument("--source", type=Path, default=KITTI, help="folder of a sequence")
     ap.add_argument("--K", dest="k_file", type=Path, default=None,
                     help="intrinsics of --source (default: KITTI's)")
@@ -175,6 +181,8 @@ def main() -> None:
         same = summaries[1] == summaries[2]
         print(f"--workers 2 / --workers 1: {rates[2] / rates[1]:.2f}x; summaries "
               f"{'identical' if same else 'DIFFER'}", flush=True)
+        backends = bench_backends(work, folder, k_file, pairing, a.method,
+                                  [b for b in a.backends.split(",") if b], a.rounds)
         dask = None if a.no_dask else bench_dask(work, folder, k_file, pairing, a.method,
                                                  summaries[2], a.rounds)
         print(json.dumps({
@@ -186,6 +194,7 @@ def main() -> None:
                               "saved_s": round(saved, 3), "saved_fraction": round(saved / t_no, 3),
                               "descriptions_per_pair": n_no, "descriptions_once": n_re},
             "workers_agree": same,
+            "backends": backends,
             "dask": dask,
         }))
     finally:
@@ -238,10 +247,42 @@ def bench_dask(work: Path, folder: Path, k_file: Path, pairing: str, method: str
             "task_overhead_ms": round(per_task, 3), "agrees_with_local": same}
 
 
-def _settings(method: str):
+def bench_backends(work: Path, folder: Path, k_file: Path, pairing: str, method: str,
+                   backends: list[str], rounds: int) -> dict | None:
+    """``run_batch --workers 1`` with each network backend, alternated ``rounds`` times on the
+    same pairs (the first backend is the baseline): pairs/s, their ratio, and on how many
+    pairs the inlier counts agree (float32 rounding differs between the backends)."""
+    if len(backends) < 2:
+        return None
+    times: dict[str, list[float]] = {b: [] for b in backends}
+    inliers: dict[str, list] = {}
+    for r in range(rounds):
+        for b in backends:
+            out = work / f"out_backend_{b}"
+            shutil.rmtree(out, ignore_errors=True)
+            rep = run_batch(folder, out, k_file=k_file, pairing=pairing, workers=1,
+                            settings=_settings(method, backend=b))
+            shutil.rmtree(out, ignore_errors=True)
+            times[b].append(rep.elapsed)
+            inliers[b] = [x["num_inliers"] for x in rep.records]
+        print(f"round {r + 1}: " + ", ".join(f"--backend {b} {times[b][-1]:.2f} s" for b in backends),
+              flush=True)
+    base = backends[0]
+    n = len(inliers[base])
+    res = {"method": method, "rounds": rounds, "seconds": {b: [round(t, 2) for t in v] for b, v in times.items()},
+           "pairs_per_s": {b: round(n * rounds / sum(v), 3) for b, v in times.items()},
+           "speedup_over_" + base: {b: round(sum(times[base]) / sum(v), 3) for b, v in times.items()},
+           "same_inliers": {b: sum(x == y for x, y in zip(inliers[b], inliers[base])) for b in backends}}
+    for b in backends[1:]:
+        print(f"--backend {b} / --backend {base}: {res['speedup_over_' + base][b]:.2f}x the pairs/s; "
+              f"the same inlier count on {res['same_inliers'][b]} of {n} pairs", flush=True)
+    return res
+
+
+def _settings(method: str, **kw):
     from vsmatch.batch import BatchSettings
 
-    return BatchSettings(method=method)
+    return BatchSettings(method=method, **kw)
 
 
 if __name__ == "__main__":
