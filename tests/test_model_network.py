@@ -132,6 +132,20 @@ def test_fast_path_equals_reference_path_eval(net):
         torch.testing.assert_close(a[k], b[k], rtol=1e-9, atol=1e-10)
 
 
+@pytest.mark.parametrize("n", [1003, 16])
+def test_query_slices_give_the_whole_attention(n):
+    """The export's sliced length-similarity attention (bounds i * n // 8, any n) is the
+    unsliced plain path up to the float32 rounding of differently blocked products."""
+    from vsmatch.model.blocks import attention
+
+    g = torch.Generator().manual_seed(n)
+    q, k, v = (torch.randn(1, 4, n, 32, generator=g) for _ in range(3))
+    pts = torch.rand(1, n, 4, generator=g)
+    whole = attention(q, k, v, pts, fast=False)
+    torch.testing.assert_close(attention(q, k, v, pts, fast=False, query_slices=8), whole,
+                               rtol=1e-5, atol=1e-6)
+
+
 def test_injecting_own_decisions_changes_nothing(net):
     x, i1, i2 = _inputs(1, 80, seed=5)
     with torch.inference_mode():

@@ -19,6 +19,9 @@ FORMAT_VERSION = "1"
 INPUT_NAMES = ("x", "image0", "image1")
 OUTPUT_NAMES = ("scores", "E", "epi", "kept", "idx_prune1", "idx_prune2", "knn_it1", "knn_it2")
 DECISIONS = ("knn_it1", "idx_prune1", "knn_it2", "idx_prune2")
+#: The length-similarity attention in this many query slices (blocks.attention): each slice's
+#: (h, N/8, N) scores stay in cache instead of one (h, N, N) tensor (64 MB at N = 2000).
+QUERY_SLICES = 8
 
 
 def graph_outputs(out: dict[str, Any]) -> tuple[Tensor, ...]:
@@ -60,14 +63,16 @@ class PrunerGraph(nn.Module):
 def export_ready(net: nn.Module) -> nn.Module:
     """A copy of ``net`` (float32, eval) whose forward traces to a static ONNX graph.
 
-    Only the code paths change, never the weights: in-graph Jacobi eigen-solver, unchunked
-    length-similarity attention, explicit-softmax cross-attention (see the module docstring).
+    Only the code paths change, never the weights: in-graph Jacobi eigen-solver, the
+    length-similarity attention in ``QUERY_SLICES`` query slices, explicit-softmax
+    cross-attention (see the module docstring).
     """
     net = copy.deepcopy(net).float().eval()
     net.eigen_solver = "jacobi"
     for m in net.modules():
         if isinstance(m, ContextFormer):
             m.transformer.fast = False
+            m.transformer.query_slices = QUERY_SLICES
         elif isinstance(m, CrossAttention):
             m.fast = False
     return net

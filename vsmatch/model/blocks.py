@@ -236,6 +236,7 @@ def attention(
     pts: Tensor | None = None,
     fast: bool = True,
     chunk_elems: int = 1 << 21,
+    query_slices: int | None = None,
 ) -> Tensor:
     """Multi-head attention, with the official length-similarity modulation when ``pts`` is given.
 
@@ -247,6 +248,9 @@ def attention(
     by all heads.  The modulation multiplies the logits, so it is not an additive SDPA mask; the
     fast path computes it in query chunks of about ``chunk_elems`` scores, so memory stays
     O(chunk) and L is never stored whole (N = 4000 would need 256 MB per head in float32).
+    ``query_slices`` (the plain path, for the ONNX export): the same in that many query slices
+    with bounds ``i * m // query_slices``, which stay symbolic in m when traced, so one graph
+    serves every N.
     """
     scale = 1.0 / math.sqrt(q.shape[-1])
     if pts is None:
@@ -254,9 +258,14 @@ def attention(
             return F.scaled_dot_product_attention(q, k, v)
         return torch.softmax(q @ k.transpose(-1, -2) * scale, dim=-1) @ v
     if not fast:
-        scores = q @ k.transpose(-1, -2) * scale
-        scores = length_similarity(pts, pts)[:, None] * scores
-        return torch.softmax(scores, dim=-1) @ v
+        m = q.shape[2]
+        outs = []
+        for i in range(query_slices or 1):
+            a, b = (i * m // query_slices, (i + 1) * m // query_slices) if query_slices else (0, m)
+            scores = q[:, :, a:b] @ k.transpose(-1, -2) * scale
+            scores = length_similarity(pts[:, a:b], pts)[:, None] * scores
+            outs.append(torch.softmax(scores, dim=-1) @ v)
+        return outs[0] if len(outs) == 1 else torch.cat(outs, dim=2)
     B, h, m, _ = q.shape
     n = k.shape[2]
     step = max(1, min(m, chunk_elems // max(1, B * h * n)))
@@ -287,6 +296,10 @@ class TransformerLayer(FastModule):
     the attention is plain softmax (VSFusion).
     """
 
+    #: query slices of the plain path's length-similarity attention (``attention``); the ONNX
+    #: export sets it, so the graph never holds the whole (h, N, N) score tensor.
+    query_slices: int | None = None
+
     def __init__(self, channels: int, heads: int) -> None:
         super().__init__()
         if channels % heads:
@@ -314,7 +327,8 @@ class TransformerLayer(FastModule):
             q, k, v = F.linear(x, w, b).split(C, dim=-1)
         else:
             q, k, v = self.q_proj(x), self.k_proj(x), self.v_proj(x)
-        ctx = attention(self._split(q), self._split(k), self._split(v), pts, fast=self.fast)
+        ctx = attention(self._split(q), self._split(k), self._split(v), pts, fast=self.fast,
+                        query_slices=self.query_slices)
         ctx = ctx.transpose(1, 2).reshape(B, n, C)
         h = self.norm1(self.out_proj(ctx) + x)
         return self.norm2(h + self.ffn2(F.gelu(self.ffn1(h))))
