@@ -68,11 +68,12 @@ def test_real_pair_meets_the_export_standard_and_the_cli_runs_both_backends(expo
     p = read_gt_pair(shared_data / "strecha", 0)
     check = compare(pr.run_graph(xs, i0, i1), net, xs, i0, i1)
     assert check.passed, check.failures
-    for backend in ("torch", "onnx"):
+    # (the graph holds its weights: a weights file beside it would be refused)
+    for backend, net_args in (("torch", ("--weights", w)), ("onnx", ("--onnx", onnx))):
         out = tmp_path / f"{backend}.json"
         r = run_cli("pair", p["image0"], p["image1"], "--K", _k_file(tmp_path, p["K0"]),
-                    "--method", "vsformer+magsac", "--weights", w, "--backend", backend,
-                    "--onnx", onnx, "--json", out, "-q")
+                    "--method", "vsformer+magsac", *net_args, "--backend", backend,
+                    "--json", out, "-q")
         assert r.returncode == 0, r.stderr
         assert len(json.loads(out.read_text())["scores"]) == xs.shape[1]
 
