@@ -158,6 +158,13 @@ def test_unparseable_files_say_what_was_tried(tmp_path: Path, text: str, match: 
     assert "\n" not in str(info.value)
 
 
+def test_a_far_principal_point_is_not_a_singular_projection(tmp_path: Path) -> None:
+    """Found by the slow fuzz run: K = [[1, 0, 0], [0, 1, 1e4], [0, 0, 1]] as a KITTI P0 was
+    called singular (|det| = 1 was held against the largest entry cubed)."""
+    cam = load_camera(write(tmp_path, "calib.txt", "P0: 1 0 0 0 0 1 10000 0 0 0 1 0\n"))
+    np.testing.assert_allclose(cam.K, [[1, 0, 0], [0, 1, 1e4], [0, 0, 1]])
+
+
 def test_binary_and_huge_files(tmp_path: Path) -> None:
     (tmp_path / "bin").write_bytes(b"\x00\x01\x02" * 10)
     with pytest.raises(IntrinsicsError, match="binary"):

@@ -83,7 +83,7 @@ def test_export_check_passed(exported) -> None:
 
 @pytest.mark.parametrize("n", [517, 64])  # 2000 and 1500: the export's own check above
 def test_parity_synthetic(exported, n: int) -> None:
-    x, i0, i1 = sample_input(n, seed=11)
+    x, i0, i1 = sample_input(n, seed=11, side_inputs=exported.pruner.side_inputs)
     _strict(compare(exported.pruner.run_graph(x, i0, i1), exported.net, x, i0, i1))
 
 
@@ -91,6 +91,10 @@ def test_parity_synthetic(exported, n: int) -> None:
 def test_parity_fixture_inputs(exported, name: str, rows: int | None) -> None:
     z = np.load(FIXTURES / "official_reference_outputs.npz", allow_pickle=False)
     x = np.ascontiguousarray(z[f"{name}_x"][:1, 0, :rows])
+    if exported.pruner.side_inputs:  # the fixture's rows with side columns drawn as sample_input's
+        n = x.shape[1]
+        side = sample_input(n, seed=12, side_inputs=exported.pruner.side_inputs)[0][:, :, 4:]
+        x = np.ascontiguousarray(np.concatenate([x, side], axis=2))
     i0, i1 = (np.ascontiguousarray(z[f"{name}_img{k}"][:1, 0]) for k in (1, 2))
     _strict(compare(exported.pruner.run_graph(x, i0, i1), exported.net, x, i0, i1))
 

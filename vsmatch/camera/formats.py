@@ -161,7 +161,11 @@ def _camera_from_projection(P: np.ndarray, where: str) -> Camera:
         raise IntrinsicsError(f"{where}: a projection matrix needs 12 finite numbers (3x4)")
     M = P[:, :3]
     det = np.linalg.det(M)
-    if not (np.isfinite(det) and abs(det) > 1e-12 * max(1.0, float(np.abs(M).max())) ** 3):
+    # |det| against the product of the column norms (Hadamard's bound, which it reaches for
+    # orthogonal columns): scale-free, so a large principal point beside a small focal length
+    # (K = [[1, 0, 0], [0, 1, 1e4], [0, 0, 1]]) is not taken for a singular matrix.
+    scale = float(np.prod(np.linalg.norm(M, axis=0)))
+    if not (np.isfinite(det) and scale > 0 and abs(det) > 1e-12 * scale):
         raise IntrinsicsError(f"{where}: the 3x3 part of the projection matrix is singular")
     K = cv2.decomposeProjectionMatrix(P)[0]
     # RQ is unique up to the signs of K's columns: make the diagonal positive, then K[2,2] = 1.
