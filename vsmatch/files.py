@@ -36,19 +36,23 @@ def check_image_path(path: str | os.PathLike) -> Path:
     return p
 
 
-def _nearest_folder(p: Path) -> Path:
-    """``p`` or the nearest path above it that exists."""
-    while not p.exists() and p != p.parent:
-        p = p.parent
-    return p
-
-
-def _probe(folder: Path) -> None:
-    """OSError unless a file can be created in ``folder`` (a temp file, removed at once:
-    permission bits alone do not say it, e.g. for root or on a read-only or special file system)."""
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".vsmatch.", suffix=".probe")
+def _unwritable(folder: Path) -> OSError | None:
+    """Why no file can be created in ``folder`` or, when it does not exist yet, in the nearest
+    folder above it (None: one can).  A temp file is made and removed at once: permission bits
+    alone do not say it, e.g. for root or on a read-only or special file system.  InputError
+    when a file stands where a folder would have to be created."""
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise InputError(f"cannot create {folder}: {existing} is not a folder")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=existing, prefix=".vsmatch.", suffix=".probe")
+    except OSError as exc:
+        return exc
     os.close(fd)
     os.unlink(tmp)
+    return None
 
 
 def check_output_file(path: str | os.PathLike, make_parents: bool = False) -> Path:
@@ -58,30 +62,21 @@ def check_output_file(path: str | os.PathLike, make_parents: bool = False) -> Pa
     folder = p.parent if str(p.parent) else Path(".")
     if not make_parents and not folder.is_dir():
         raise InputError(f"output folder does not exist: {folder}")
-    existing = _nearest_folder(folder)
-    if not existing.is_dir():
-        raise InputError(f"cannot create {folder}: {existing} is not a folder")
-    try:
-        _probe(existing)
-    except OSError as exc:
-        raise FileSystemError(f"cannot write {p}: {exc.strerror or exc}", exc.errno) from None
+    exc = _unwritable(folder)
+    if exc is not None:
+        raise FileSystemError(f"cannot write {p}: {exc.strerror or exc}", exc.errno)
     return p
 
 
 def check_output_folder(path: str | os.PathLike) -> Path:
     """``path`` as a Path; InputError unless it is a folder a file can be written in, or can
-    be created as one (nothing is created: the nearest existing folder above it is tried)."""
+    be created as one (nothing is created)."""
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise InputError(f"--out exists and is not a folder: {p}")
-    existing = _nearest_folder(p)
-    if not existing.is_dir():
-        raise InputError(f"cannot create {p}: {existing} is not a folder")
-    try:
-        _probe(existing)
-    except OSError as exc:
-        raise InputError(f"cannot {'write in' if existing == p else 'create'} {p}: "
-                         f"{exc.strerror or exc}") from None
+    exc = _unwritable(p)
+    if exc is not None:
+        raise InputError(f"cannot {'write in' if p.is_dir() else 'create'} {p}: {exc.strerror or exc}")
     return p
 
 
