@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import re
+import sys
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -275,13 +276,13 @@ _WORKER: PairEvaluator | None = None
 
 def _worker_init(root: str, settings: EvalSettings) -> None:
     # Each worker builds its own cache and loads the model once (WorkerPool has already split
-    # OpenCV's threads between the workers; torch gets the fixed settings.threads).
+    # OpenCV's threads between the workers; the network gets the fixed settings.threads:
+    # onnxruntime's session is made with them, torch's are set once it is loaded).
     global _WORKER
-    if needs_network(settings.methods):
-        import torch
-
-        torch.set_num_threads(settings.threads)
     _WORKER = PairEvaluator(root, settings)
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(settings.threads)
 
 
 def _worker_run(item: tuple[int, PairInfo]) -> tuple[int, dict[str, Any]]:
@@ -324,10 +325,10 @@ def run_eval(
     with bar:
         task = bar.add_task("eval", total=len(pairs))
         if workers == 1:
-            if needs_network(settings.methods):
-                import torch  # noqa: F401 - imported now, so its threads are set below
+            # The pruner is loaded first (torch only if it runs under torch), then torch's
+            # threads are fixed around the pairs (onnxruntime's are the session's).
+            evaluator = PairEvaluator(root, settings, pruner=pruner)
             with fixed_torch_threads(settings.threads):
-                evaluator = PairEvaluator(root, settings, pruner=pruner)
                 for i, pair in enumerate(pairs):
                     records[i] = evaluate_pair(evaluator, pair)
                     bar.advance(task)

@@ -29,7 +29,7 @@ What the export changes (reference §8), all without changing the arithmetic:
 * the length-similarity attention of the ContextFormers takes the plain path in
   ``graph.QUERY_SLICES`` query slices with bounds ``i * N // 8`` (the fast path's chunk loop runs
   over a size that depends on N; these bounds stay symbolic): the arithmetic of one whole
-  (h, N, N) score tensor (bit-identical outputs on the shipped weights at N = 2000), 4 %
+  (h, N, N) score tensor (bit-identical outputs on the shipped weights at N = 2000), 3-6 %
   faster under onnxruntime; the visual cross-attention takes the explicit softmax path (the
   exporter's SDPA translation takes 4-D inputs only);
 * after export, point-axis means and sums (every InstanceNorm: 160 reductions) are rewritten

@@ -33,6 +33,7 @@ from vsmatch import confidence
 from vsmatch.calibration import calibration_summary
 from vsmatch.evaluate import (EvalSettings, build_report, pose_auc, resolve_distortion, run_eval,
                               write_report)
+from vsmatch.features import DEFAULT_MAX_SIZE
 from vsmatch.files import write_bytes_atomic
 from vsmatch.pairs import read_pairs
 from vsmatch.runtime import DEFAULT_WEIGHTS_FILE, weights_digest
@@ -77,10 +78,9 @@ def build_tables(data: Path, out: Path, cache_dir: str | None, methods=METHODS, 
             written.append(path)
             if path.is_file():
                 continue
-            sized = {} if max_size is None else {"max_size": int(max_size)}
             settings = EvalSettings(methods=list(methods), cache_dir=cache_dir, intrinsics=mode,
                                     threads=threads, dist=resolve_distortion(pairs_file, root, None),
-                                    **sized)
+                                    max_size=DEFAULT_MAX_SIZE if max_size is None else int(max_size))
             records = run_eval(pairs, root, settings, progress=False)
             meta = {"pairs_file": str(pairs_file), "root": str(root),
                     "selection": {"include": inc, "exclude": exc, "every": every}}
@@ -156,6 +156,11 @@ def rows_from_reports(paths: list[Path], source: str | None = None, side: str | 
 def of_source(rows: Rows, src: str) -> np.ndarray:
     """The rows of ``src`` at any size (``SOURCE`` and ``SOURCE@S``)."""
     return np.array([str(s).split("@")[0] == src for s in rows.source], bool)
+
+
+def at_smaller_size(rows: Rows) -> np.ndarray:
+    """The rows of the ``--also`` tables (sources tagged ``SOURCE@S``)."""
+    return np.array(["@" in str(s) for s in rows.source], bool)
 
 
 def is_network(method: np.ndarray) -> np.ndarray:
@@ -351,14 +356,14 @@ def main(argv: list[str] | None = None) -> int:
                          "vsmatch.training.confidence_fit), methods " + ", ".join(METHODS)
                          + ", with and without K"
                          + (" (also at SIFT sizes " + ", ".join(sorted({str(s).split("@")[1] for s in
-                            train.source if "@" in str(s)})) + ")" if a.also else ""),
+                            train.where(at_smaller_size(train)).source})) + ")" if a.also else ""),
             "l2": {"network": l2n, "agnostic": l2a},
             "rows": len(train)}
     model = fit_pair(train, l2n, l2a, sha, meta)
     result: dict[str, Any] = {"l2_log_loss": {k: {str(l): v for l, v in d.items()} for k, d in scores.items()},
                               "chosen": {"network": l2n, "agnostic": l2a}, "rows": {
                                   "train": len(train), "held_out": len(held)}}
-    sized = np.array(["@" in str(x) for x in held.source], bool)
+    sized = at_smaller_size(held)
     result["held_out"] = table(held.where(~sized), predict_rows(model, held.where(~sized), sha))
     if sized.any():
         result["held_out_smaller"] = table(held.where(sized), predict_rows(model, held.where(sized), sha))
