@@ -236,7 +236,7 @@ def test_adapted_weights_export_to_onnx(adapted, tmp_path):
 
 
 @pytest.mark.parametrize("case", ["one_photo", "unreadable", "bad_weights", "too_few_registered",
-                                  "min_inliers_too_high", "min_inliers_zero"])
+                                  "min_inliers_too_high", "min_inliers_zero", "train_rotation_zero"])
 def test_bad_input_is_one_line(case, tmp_path, shared_data):
     photos = tmp_path / "photos"
     extra: list[str] = []
@@ -258,6 +258,9 @@ def test_bad_input_is_one_line(case, tmp_path, shared_data):
         link_images(shared_data / ENTRY, photos, NAMES[:4])
         extra = ["--min-inliers", "5000" if case.endswith("high") else "0"]
         want = 3 if case.endswith("high") else 2
+    elif case == "train_rotation_zero":
+        link_images(shared_data / ENTRY, photos, NAMES[:4])
+        extra = ["--max-train-rotation", "0"]
     else:
         link_images(shared_data / ENTRY, photos, NAMES[:4])
         (tmp_path / "w.safetensors").write_bytes(b"garbage")
@@ -266,8 +269,8 @@ def test_bad_input_is_one_line(case, tmp_path, shared_data):
     assert r.returncode == want, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in r.stderr, r.stderr
-    if case.startswith("min_inliers"):  # the line names the option to change
-        assert "--min-inliers" in lines[0], lines[0]
+    if case.startswith("min_inliers") or case == "train_rotation_zero":  # it names the option
+        assert ("--min-inliers" if case.startswith("min") else "--max-train-rotation") in lines[0], lines[0]
 
 
 def test_a_setting_added_later_reads_as_its_default(tmp_path):
@@ -320,6 +323,16 @@ def test_select_applies_each_rule_and_the_split():
     assert "triangulation" in got[("c", "d")][1]
     assert got[("a", "d")] == ("", "one image held out, one not")
     assert got[("d", "e")] == ("val", "")
+
+
+def test_training_pairs_may_turn_further_than_validation_pairs():
+    C = pairs.Candidate
+    cands = [C("a", "b", 500, 50, 5), C("d", "e", 500, 50, 5), C("a", "c", 500, 70, 5)]
+    got = {(c.name0, c.name1): (c.split, c.reason)
+           for c in pairs.select(cands, held_out=["d", "e"], max_train_rotation_deg=60)}
+    assert got[("a", "b")] == ("train", "")
+    assert got[("d", "e")][0] == "" and "rotation 50.0 deg > 40" in got[("d", "e")][1]
+    assert "rotation 70.0 deg > 60" in got[("a", "c")][1]
 
 
 def test_holdout_is_seeded_and_a_fraction_of_images():

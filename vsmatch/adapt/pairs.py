@@ -5,7 +5,9 @@
   are seen under a median triangulation angle of at least ``MIN_TRIANGULATION_DEG``. These are
   the rules ``../shared/data`` picked its real pairs by (optical axes within 30-40 degrees, a
   minimum baseline), with the baseline measured against the depth of the scene instead of in
-  metres: a reconstruction from photos alone has no scale.
+  metres: a reconstruction from photos alone has no scale. Training pairs may turn further
+  (``max_train_rotation_deg``): their pseudo ground truth is as good, and a place gives few
+  pairs; validation pairs, and the held-out draw, keep the data's rules.
 * **held out**: a seeded ``fraction`` of the registered *images* (not pairs) is kept for
   validation, grown from one random photo through its usable pairs (:func:`holdout_images`).
   Validation pairs have both images held out, training pairs neither; pairs across the two
@@ -44,6 +46,8 @@ MIN_COVISIBLE = 50
 # ../shared/data kept pairs whose optical axes differ by at most 30-40 degrees (Strecha 40,
 # dino and fox 30): wider pairs are rare in training and SIFT matches them poorly.
 MAX_ROTATION_DEG = 40.0
+# The rotation cap of training pairs (``adapt --max-train-rotation``).
+MAX_TRAIN_ROTATION_DEG = 40.0
 # A scale-free minimum baseline: the median angle under which the two cameras see their common
 # points. Strecha's 0.3 m at its 10-20 m depth is 0.9-1.7 degrees; below this a pair is close
 # to a pure rotation and its essential matrix (the label) is ill-conditioned.
@@ -163,17 +167,22 @@ def holdout_images(names: Sequence[str], fraction: float, seed: int = SEED,
 
 def select(cands: Sequence[Candidate], held_out: Iterable[str], *, min_covisible: int = MIN_COVISIBLE,
            max_rotation_deg: float = MAX_ROTATION_DEG,
-           min_triangulation_deg: float = MIN_TRIANGULATION_DEG) -> list[Candidate]:
-    """``cands`` with ``split`` and ``reason`` set by the rules (the module docstring)."""
+           min_triangulation_deg: float = MIN_TRIANGULATION_DEG,
+           max_train_rotation_deg: float | None = None) -> list[Candidate]:
+    """``cands`` with ``split`` and ``reason`` set by the rules (the module docstring);
+    ``max_train_rotation_deg`` (default: ``max_rotation_deg``) caps the training pairs'
+    rotation instead."""
     held = set(held_out)
+    train_cap = max_rotation_deg if max_train_rotation_deg is None else max_train_rotation_deg
     out = []
     for c in cands:
         c = Candidate(**{**asdict(c), "split": "", "reason": ""})
         n_held = (c.name0 in held) + (c.name1 in held)
+        cap = train_cap if n_held == 0 else max_rotation_deg
         if c.covisible < min_covisible:
             c.reason = f"{c.covisible} common points < {min_covisible}"
-        elif c.rotation_deg > max_rotation_deg:
-            c.reason = f"rotation {c.rotation_deg:.1f} deg > {max_rotation_deg:g}"
+        elif c.rotation_deg > cap:
+            c.reason = f"rotation {c.rotation_deg:.1f} deg > {cap:g}"
         elif c.triangulation_deg < min_triangulation_deg:
             c.reason = f"triangulation angle {c.triangulation_deg:.2f} deg < {min_triangulation_deg:g}"
         elif n_held == 1:
@@ -259,6 +268,7 @@ def model_tracks(model_dir: str | Path) -> list[tuple[np.ndarray, list[str]]]:
 
 def make_pairs(model_dir: str | Path, photos: str | Path, out: str | Path, *,
                holdout: float = HOLDOUT, seed: int = SEED, max_size: int, feature_cache: str | Path | None,
+               max_train_rotation_deg: float = MAX_TRAIN_ROTATION_DEG,
                progress: Callable[[str, int, int], None] | None = None) -> PairsResult:
     """The whole stage (module docstring): model -> pairs files -> labelled caches in ``out``.
 
@@ -274,9 +284,9 @@ def make_pairs(model_dir: str | Path, photos: str | Path, out: str | Path, *,
             raise InputError(f"photo name {n!r} has white space, which a pairs file cannot hold: rename it")
     poses = {n: (views[n].R, views[n].t) for n in names}
     cands = candidates(model_tracks(model_dir), poses)
-    usable = [c for c in select(cands, held_out=()) if c.split]
+    usable = [c for c in select(cands, held_out=()) if c.split]  # the data's rules
     held = holdout_images(names, holdout, seed, usable)
-    chosen = select(cands, held)
+    chosen = select(cands, held, max_train_rotation_deg=max_train_rotation_deg)
     lines: dict[str, list[str]] = {"train": [], "val": []}
     for c in chosen:
         if c.split:
@@ -285,6 +295,7 @@ def make_pairs(model_dir: str | Path, photos: str | Path, out: str | Path, *,
             lines[c.split].append(pair_line(c.name0, c.name1, v0.camera.K, v1.camera.K, T))
     counts = {k: len(v) for k, v in lines.items()}
     stats = {"rules": {"min_covisible": MIN_COVISIBLE, "max_rotation_deg": MAX_ROTATION_DEG,
+                       "max_train_rotation_deg": max_train_rotation_deg,
                        "min_triangulation_deg": MIN_TRIANGULATION_DEG, "holdout": holdout, "seed": seed},
              "registered": names, "held_out": held, "counts": counts,
              "pairs": [asdict(c) for c in chosen]}

@@ -44,6 +44,7 @@ class AdaptSettings:
     max_size: int = DEFAULT_MAX_SIZE  # the inference front end the adapted weights will run behind
     replay: str = finetune.REPLAY
     min_inliers: int = MIN_NUM_INLIERS  # the mapper's view graph (reconstruct --min-inliers)
+    max_train_rotation: float = pairs.MAX_TRAIN_ROTATION_DEG
     minutes: float = MINUTES
     workers: int = WORKERS
 
@@ -128,6 +129,8 @@ def _adapt(photos: Path, out: Path, s: AdaptSettings, progress: bool, console) -
         raise InputError(f"--workers must be >= 1, got {s.workers}")
     if s.min_inliers < 1:
         raise InputError(f"--min-inliers must be >= 1, got {s.min_inliers}")
+    if not 0.0 < s.max_train_rotation <= 180.0:
+        raise InputError(f"--max-train-rotation must be in (0, 180] degrees, got {s.max_train_rotation}")
     if s.k_file is not None and not Path(s.k_file).is_file():
         raise InputError(f"--K file not found: {s.k_file}")
     n_synth, replay_caches = finetune.parse_replay(s.replay)
@@ -157,7 +160,7 @@ def _adapt(photos: Path, out: Path, s: AdaptSettings, progress: bool, console) -
             with bar:
                 res = pairs.make_pairs(rec_dir / "sparse" / "0", photos, pairs_dir, holdout=s.holdout,
                                        seed=s.seed, max_size=s.max_size, feature_cache=features,
-                                       progress=cb)
+                                       max_train_rotation_deg=s.max_train_rotation, progress=cb)
             done_pairs = res.as_dict()
             _write_json(pairs_dir / "done.json", done_pairs)
     st.say(f"{len(reconstruct.registered(summary))} images registered, {len(done_pairs['held_out'])} "

@@ -8,6 +8,7 @@ import click
 
 from vsmatch.adapt import AdaptSettings
 from vsmatch.adapt import adapt as run_adapt
+from vsmatch.adapt.pairs import MAX_TRAIN_ROTATION_DEG
 from vsmatch.adapt.run import MINUTES
 from vsmatch.cli.app import main
 from vsmatch.cli.options import max_size_option
@@ -41,11 +42,14 @@ from vsmatch.files import check_output_folder
               help="Pairs with fewer inlier matches stay out of the reconstruction (reconstruct "
                    "--min-inliers); photos with little texture (a few hundred keypoints) may "
                    "need 30-50 (docs/adapt.md).")
+@click.option("--max-train-rotation", default=MAX_TRAIN_ROTATION_DEG, show_default=True, type=float,
+              help="Largest rotation (degrees) between the two photos of a training pair; "
+                   "validation pairs keep 40, the rule of the project's real pairs.")
 @max_size_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars; only errors and the result line.")
 def adapt(photos: Path, out_dir: Path, k_file: Path | None, weights: str, minutes: float,
-          holdout: float, replay: str, seed: int, workers: int, min_inliers: int, max_size: int,
-          quiet: bool) -> None:
+          holdout: float, replay: str, seed: int, workers: int, min_inliers: int,
+          max_train_rotation: float, max_size: int, quiet: bool) -> None:
     """Fine-tune the network for one place from a folder of its photos (no poses needed).
 
     Reconstructs the photos (ratio+poselib, pycolmap's mapper), turns co-visible pairs into
@@ -58,7 +62,7 @@ def adapt(photos: Path, out_dir: Path, k_file: Path | None, weights: str, minute
     settings = AdaptSettings(photos=str(photos), k_file=None if k_file is None else str(k_file),
                              weights=weights, holdout=holdout, seed=seed, max_size=max_size,
                              replay=replay, min_inliers=min_inliers, minutes=minutes,
-                             workers=workers)
+                             workers=workers, max_train_rotation=max_train_rotation)
     doc = run_adapt(photos, out_dir, settings, progress=not quiet,
                 console=Console(stderr=True, quiet=quiet))
     if not quiet:
