@@ -269,6 +269,8 @@ def test_bad_input_is_one_line(case, tmp_path, shared_data):
     assert r.returncode == want, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in r.stderr, r.stderr
+    if want == 2:  # refused before any work: no output folder left behind
+        assert not (tmp_path / "out").exists()
     if case.startswith("min_inliers") or case == "train_rotation_zero":  # it names the option
         assert ("--min-inliers" if case.startswith("min") else "--max-train-rotation") in lines[0], lines[0]
 

@@ -40,13 +40,8 @@ def registered(summary: dict[str, Any]) -> list[str]:
     return list(summary["models"][0]["registered"]) if summary.get("models") else []
 
 
-def reconstruct_photos(photos: str | Path, out: str | Path, *, k_file: str | Path | None,
-                       max_size: int, min_inliers: int = MIN_NUM_INLIERS, workers: int = 1,
-                       progress: bool = False, console=None) -> dict[str, Any]:
-    """Reconstruct ``photos`` into ``out`` (skipped when already finished); returns its
-    summary (``vsmatch reconstruct``'s summary.json). EstimationError when fewer than
-    MIN_REGISTERED images are registered. ``min_inliers``: pairs with fewer inlier matches stay
-    out of the mapper's view graph (``reconstruct --min-inliers``)."""
+def check_photos(photos: str | Path) -> list[str]:
+    """The image names in ``photos``; InputError when it is not a folder or has too few."""
     photos = Path(photos)
     if not photos.is_dir():
         raise InputError(f"PHOTOS must be a folder of photos: {photos}")
@@ -54,6 +49,17 @@ def reconstruct_photos(photos: str | Path, out: str | Path, *, k_file: str | Pat
     if len(names) < MIN_REGISTERED:
         raise InputError(f"{photos} has {len(names)} photo(s); adapt needs at least "
                          f"{MIN_REGISTERED} of one place (more is better: 20-30)")
+    return names
+
+
+def reconstruct_photos(photos: str | Path, out: str | Path, *, k_file: str | Path | None,
+                       max_size: int, min_inliers: int = MIN_NUM_INLIERS, workers: int = 1,
+                       progress: bool = False, console=None) -> dict[str, Any]:
+    """Reconstruct ``photos`` into ``out`` (skipped when already finished); returns its
+    summary (``vsmatch reconstruct``'s summary.json). EstimationError when fewer than
+    MIN_REGISTERED images are registered. ``min_inliers``: pairs with fewer inlier matches stay
+    out of the mapper's view graph (``reconstruct --min-inliers``)."""
+    check_photos(photos)
     summary = finished(out)
     if summary is None:
         settings = BatchSettings(method=METHOD, max_size=max_size)

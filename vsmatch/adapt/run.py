@@ -119,8 +119,7 @@ def adapt(photos: str | Path, out: str | Path, settings: AdaptSettings | None = 
 def _adapt(photos: Path, out: Path, s: AdaptSettings, progress: bool, console) -> dict[str, Any]:
     from vsmatch.model import load  # imports torch: `import vsmatch.adapt` (the CLI) must not
 
-    if not photos.is_dir():
-        raise InputError(f"PHOTOS must be a folder of photos: {photos}")
+    reconstruct.check_photos(photos)  # before DIR is made: a wrong folder leaves nothing behind
     if not 0.0 < s.holdout < 1.0:
         raise InputError(f"--holdout must be a fraction between 0 and 1, got {s.holdout}")
     if not s.minutes > 0:
