@@ -236,7 +236,8 @@ def test_adapted_weights_export_to_onnx(adapted, tmp_path):
 
 
 @pytest.mark.parametrize("case", ["one_photo", "unreadable", "bad_weights", "too_few_registered",
-                                  "min_inliers_too_high", "min_inliers_zero", "train_rotation_zero"])
+                                  "min_inliers_too_high", "min_inliers_zero", "train_rotation_zero",
+                                  "lr_warmup_negative"])
 def test_bad_input_is_one_line(case, tmp_path, shared_data):
     photos = tmp_path / "photos"
     extra: list[str] = []
@@ -258,9 +259,9 @@ def test_bad_input_is_one_line(case, tmp_path, shared_data):
         link_images(shared_data / ENTRY, photos, NAMES[:4])
         extra = ["--min-inliers", "5000" if case.endswith("high") else "0"]
         want = 3 if case.endswith("high") else 2
-    elif case == "train_rotation_zero":
+    elif case in ("train_rotation_zero", "lr_warmup_negative"):
         link_images(shared_data / ENTRY, photos, NAMES[:4])
-        extra = ["--max-train-rotation", "0"]
+        extra = ["--max-train-rotation", "0"] if case.startswith("train") else ["--lr-warmup", "-1"]
     else:
         link_images(shared_data / ENTRY, photos, NAMES[:4])
         (tmp_path / "w.safetensors").write_bytes(b"garbage")
@@ -271,8 +272,10 @@ def test_bad_input_is_one_line(case, tmp_path, shared_data):
     assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in r.stderr, r.stderr
     if want == 2:  # refused before any work: no output folder left behind
         assert not (tmp_path / "out").exists()
-    if case.startswith("min_inliers") or case == "train_rotation_zero":  # it names the option
-        assert ("--min-inliers" if case.startswith("min") else "--max-train-rotation") in lines[0], lines[0]
+    named = {"min_inliers_too_high": "--min-inliers", "min_inliers_zero": "--min-inliers",
+             "train_rotation_zero": "--max-train-rotation", "lr_warmup_negative": "--lr-warmup"}
+    if case in named:  # the line names the option to change
+        assert named[case] in lines[0], lines[0]
 
 
 def test_a_setting_added_later_reads_as_its_default(tmp_path):

@@ -249,6 +249,19 @@ def test_side_input_run_from_init_weights_and_snapshot_resume(tiny_cache, tmp_pa
     assert next(load(tmp_path / "d" / "last.safetensors").parameters()).dtype == torch.float32
 
 
+def test_lr_warms_up_from_init_weights_when_asked(tiny_cache, tmp_path):
+    """init_warmup (adapt --lr-warmup): the lr ramps over lr_warmup steps from trained weights;
+    without it the run starts at the full rate, as the recipe does."""
+    from vsmatch.model import VSFormer, VSFormerConfig
+
+    torch.manual_seed(6)
+    init = str(save_weights(VSFormer(VSFormerConfig()), tmp_path / "init.safetensors"))
+    train(_cfg(tiny_cache, tmp_path / "w", steps=2, init=init, lr=1e-3, lr_warmup=4, init_warmup=True))
+    assert [float(r["lr"]) for r in _rows(tmp_path / "w" / "log.csv")] == pytest.approx([2.5e-4, 5e-4])
+    train(_cfg(tiny_cache, tmp_path / "n", steps=2, init=init, lr=1e-3, lr_warmup=4))
+    assert [float(r["lr"]) for r in _rows(tmp_path / "n" / "log.csv")] == pytest.approx([1e-3, 1e-3])
+
+
 def test_cosine_schedule_and_essential_weight_in_a_run(tiny_cache, tmp_path):
     """--lr-schedule cosine: the lr of optimiser step s is lr * (1 + cos(pi s / steps)) / 2,
     a pure function of the step (so a resumed run follows the same curve);

@@ -41,6 +41,9 @@ BATCH = 4
 NUM_POINTS = 1000
 # Decay of the weights' moving average per step (``vsmatch train --ema``); 0: the raw weights.
 EMA = 0.0
+# Steps of linear learning-rate warm-up from the starting weights (their Adam moments start at
+# zero); 0: the full rate from the first step.
+LR_WARMUP = 0
 VAL_EVERY = 25
 SAVE_EVERY = 10
 STEP_CAP = 100_000
@@ -148,9 +151,10 @@ def finished(out: str | Path) -> dict[str, Any] | None:
 
 def finetune(train_cache: Path, val_cache: Path, out: str | Path, *, weights: str, minutes: float,
              replay: list[Path], threads: int | None = None, progress: bool = False,
-             console=None, seed: int = 0, ema: float = EMA) -> dict[str, Any]:
+             console=None, seed: int = 0, ema: float = EMA, lr_warmup: int = LR_WARMUP) -> dict[str, Any]:
     """Fine-tune ``weights`` on ``train_cache`` (+ ``replay`` caches) for ``minutes`` of wall
-    time into ``out`` (Trainer files; best.safetensors is the best validation step). Resumes
+    time into ``out`` (Trainer files; best.safetensors is the best validation step), the lr
+    ramped up linearly over the first ``lr_warmup`` steps (0: none). Resumes
     from out/state.pt. A run already finished with at least ``minutes`` is not redone.
     Raises Interrupted (after saving the state) on Ctrl-C / SIGTERM."""
     from vsmatch.training.train import TrainConfig, Trainer, stop_on_signals  # imports torch: only fine-tuning needs it
@@ -166,7 +170,7 @@ def finetune(train_cache: Path, val_cache: Path, out: str | Path, *, weights: st
     cfg = TrainConfig(data=specs, val=[str(val_cache)], out=str(out), steps=STEP_CAP, batch=BATCH,
                       num_points=NUM_POINTS, essential_warmup=0, val_every=VAL_EVERY, val_pairs=0,
                       save_every=SAVE_EVERY, seed=seed, threads=threads, init=weights,
-                      select="kept_poselib", ema=ema)
+                      select="kept_poselib", ema=ema, lr_warmup=lr_warmup, init_warmup=lr_warmup > 0)
     trainer = Trainer(cfg, console)
     trainer.restore(resume=(out / "state.pt").is_file())
     (out / DONE).unlink(missing_ok=True)
@@ -204,7 +208,7 @@ def finetune(train_cache: Path, val_cache: Path, out: str | Path, *, weights: st
                "minutes": minutes, "data": specs, "pairs_per_epoch": len(trainer.stream),
                "batch": BATCH, "num_points": NUM_POINTS, "lr": trainer.lr,
                "side_inputs": list(trainer.side_inputs), "skipped_steps": trainer.skipped_total,
-               "ema": ema}
+               "ema": ema, "lr_warmup": lr_warmup}
     write_bytes_atomic(out / DONE, (json.dumps(summary, indent=1) + "\n").encode())
     return summary
 

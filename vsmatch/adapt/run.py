@@ -45,6 +45,7 @@ class AdaptSettings:
     replay: str = finetune.REPLAY
     min_inliers: int = MIN_NUM_INLIERS  # the mapper's view graph (reconstruct --min-inliers)
     max_train_rotation: float = pairs.MAX_TRAIN_ROTATION_DEG
+    lr_warmup: int = finetune.LR_WARMUP
     minutes: float = MINUTES
     workers: int = WORKERS
 
@@ -128,6 +129,8 @@ def _adapt(photos: Path, out: Path, s: AdaptSettings, progress: bool, console) -
         raise InputError(f"--workers must be >= 1, got {s.workers}")
     if s.min_inliers < 1:
         raise InputError(f"--min-inliers must be >= 1, got {s.min_inliers}")
+    if s.lr_warmup < 0:
+        raise InputError(f"--lr-warmup must be >= 0 steps, got {s.lr_warmup}")
     if not 0.0 < s.max_train_rotation <= 180.0:
         raise InputError(f"--max-train-rotation must be in (0, 180] degrees, got {s.max_train_rotation}")
     if s.k_file is not None and not Path(s.k_file).is_file():
@@ -189,7 +192,7 @@ def _adapt(photos: Path, out: Path, s: AdaptSettings, progress: bool, console) -
             trained = finetune.finetune(Path(done_pairs["train_cache"]), Path(done_pairs["val_cache"]),
                                         train_dir, weights=s.weights, minutes=s.minutes,
                                         replay=replay_files, threads=s.workers, progress=progress,
-                                        console=console, seed=s.seed)
+                                        console=console, seed=s.seed, lr_warmup=s.lr_warmup)
     weights = out / "weights.safetensors"
     finetune.write_weights(train_dir / "best.safetensors", weights, {
         "adapted_from": s.weights, "adapt_photos": s.photos, "best_step": str(trained["best_step"]),

@@ -8,6 +8,7 @@ import click
 
 from vsmatch.adapt import AdaptSettings
 from vsmatch.adapt import adapt as run_adapt
+from vsmatch.adapt.finetune import LR_WARMUP
 from vsmatch.adapt.pairs import MAX_TRAIN_ROTATION_DEG
 from vsmatch.adapt.run import MINUTES
 from vsmatch.cli.app import main
@@ -45,11 +46,13 @@ from vsmatch.files import check_output_folder
 @click.option("--max-train-rotation", default=MAX_TRAIN_ROTATION_DEG, show_default=True, type=float,
               help="Largest rotation (degrees) between the two photos of a training pair; "
                    "validation pairs keep 40, the rule of the project's real pairs.")
+@click.option("--lr-warmup", default=LR_WARMUP, show_default=True, type=int,
+              help="Steps over which the learning rate ramps up from zero (0: none).")
 @max_size_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars; only errors and the result line.")
 def adapt(photos: Path, out_dir: Path, k_file: Path | None, weights: str, minutes: float,
           holdout: float, replay: str, seed: int, workers: int, min_inliers: int,
-          max_train_rotation: float, max_size: int, quiet: bool) -> None:
+          max_train_rotation: float, lr_warmup: int, max_size: int, quiet: bool) -> None:
     """Fine-tune the network for one place from a folder of its photos (no poses needed).
 
     Reconstructs the photos (ratio+poselib, pycolmap's mapper), turns co-visible pairs into
@@ -62,7 +65,8 @@ def adapt(photos: Path, out_dir: Path, k_file: Path | None, weights: str, minute
     settings = AdaptSettings(photos=str(photos), k_file=None if k_file is None else str(k_file),
                              weights=weights, holdout=holdout, seed=seed, max_size=max_size,
                              replay=replay, min_inliers=min_inliers, minutes=minutes,
-                             workers=workers, max_train_rotation=max_train_rotation)
+                             workers=workers, max_train_rotation=max_train_rotation,
+                             lr_warmup=lr_warmup)
     doc = run_adapt(photos, out_dir, settings, progress=not quiet,
                 console=Console(stderr=True, quiet=quiet))
     if not quiet:

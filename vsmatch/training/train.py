@@ -111,6 +111,7 @@ class TrainConfig:
     init: str | None = None  # weights to start from (side-input columns added as zeros)
     select: str = "e_hat"  # validation figure that picks best.safetensors (VAL_SELECT)
     lr_warmup: int = 100  # steps of linear lr warm-up after a --resume-from snapshot
+    init_warmup: bool = False  # the same warm-up from ``init``'s weights (fresh Adam moments on trained weights)
     lr_schedule: str = "constant"  # LR_SCHEDULES: constant (official) or cosine decay to 0 at `steps`
     essential_weight: float = 0.5  # weight of the essential term (official 0.5)
     label_px: float | None = None  # None: the official label d < 1e-4; else d < (label_px / f)^2
@@ -334,6 +335,8 @@ class Trainer:
             self.lr_warm_from = self.step
         elif resume:
             self._say(f"no state in {self.out}; starting from scratch")
+        if self.step == 0 and self.lr_warm_from is None and self.cfg.init and self.cfg.init_warmup:
+            self.lr_warm_from = 0
         if self.is_main:
             if resume or resume_from:
                 _truncate_csv(self.out / "log.csv", self.step)
@@ -374,7 +377,8 @@ class Trainer:
 
     def current_lr(self) -> float:
         """The scheduled lr (:func:`scheduled_lr`), ramped linearly over ``lr_warmup`` steps
-        after a snapshot resume (the Adam moments start again from zero there)."""
+        after a snapshot resume, or from ``init`` with ``init_warmup`` (the Adam moments start
+        from zero there)."""
         lr = scheduled_lr(self.lr, self.step, self.cfg.steps, self.cfg.lr_schedule)
         if self.lr_warm_from is None or self.cfg.lr_warmup <= 0:
             return lr
