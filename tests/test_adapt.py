@@ -294,6 +294,24 @@ def test_a_setting_added_later_reads_as_its_default(tmp_path):
         _check_settings(tmp_path, AdaptSettings("photos", min_inliers=30))
 
 
+
+def test_a_folder_made_before_the_training_rules_changed_keeps_its_own(tmp_path):
+    """Folders made before --max-train-rotation / --lr-warmup used 40 degrees and no warm-up:
+    they resume with those, and the new defaults (another run) are refused there."""
+    from dataclasses import asdict
+
+    from vsmatch.adapt.run import VERSION, AdaptSettings, _check_settings
+    from vsmatch.errors import InputError
+
+    old = {"version": VERSION, **asdict(AdaptSettings("photos"))}
+    del old["max_train_rotation"], old["lr_warmup"]
+    (tmp_path / "adapt.json").write_text(json.dumps(old))
+    _check_settings(tmp_path, AdaptSettings("photos", max_train_rotation=40.0, lr_warmup=0))
+    (tmp_path / "adapt.json").write_text(json.dumps(old))
+    with pytest.raises(InputError, match="max_train_rotation|lr_warmup"):
+        _check_settings(tmp_path, AdaptSettings("photos"))
+
+
 # ----------------------------------------------------------------------------- units
 
 

@@ -41,9 +41,10 @@ BATCH = 4
 NUM_POINTS = 1000
 # Decay of the weights' moving average per step (``vsmatch train --ema``); 0: the raw weights.
 EMA = 0.0
-# Steps of linear learning-rate warm-up from the starting weights (their Adam moments start at
-# zero); 0: the full rate from the first step.
-LR_WARMUP = 0
+# Steps of linear learning-rate warm-up from the starting weights: their Adam moments start at
+# zero, and the full rate at once moves every weight by about the rate in the first steps, as
+# `vsmatch train --resume-from` warms up for the same reason (docs/adapt.md); 0: none.
+LR_WARMUP = 100
 VAL_EVERY = 25
 SAVE_EVERY = 10
 STEP_CAP = 100_000

@@ -46,8 +46,10 @@ MIN_COVISIBLE = 50
 # ../shared/data kept pairs whose optical axes differ by at most 30-40 degrees (Strecha 40,
 # dino and fox 30): wider pairs are rare in training and SIFT matches them poorly.
 MAX_ROTATION_DEG = 40.0
-# The rotation cap of training pairs (``adapt --max-train-rotation``).
-MAX_TRAIN_ROTATION_DEG = 40.0
+# The rotation cap of training pairs (``adapt --max-train-rotation``): a place gives few pairs
+# under the data's rules (Strecha's castle-P30: 42 of 105 co-visible pairs, 53 of the rest
+# turned further), and a wider pair's pseudo ground truth is as good (docs/adapt.md).
+MAX_TRAIN_ROTATION_DEG = 60.0
 # A scale-free minimum baseline: the median angle under which the two cameras see their common
 # points. Strecha's 0.3 m at its 10-20 m depth is 0.9-1.7 degrees; below this a pair is close
 # to a pure rotation and its essential matrix (the label) is ill-conditioned.

@@ -52,6 +52,8 @@ class AdaptSettings:
 
 _MAY_CHANGE = ("minutes", "workers")
 _DEFAULTS = {f.name: f.default for f in fields(AdaptSettings)}
+# Settings added later whose default is not what a folder made before them used.
+_BEFORE_ADDED = {"max_train_rotation": 40.0, "lr_warmup": 0}
 
 
 def _check_settings(out: Path, s: AdaptSettings) -> None:
@@ -62,8 +64,9 @@ def _check_settings(out: Path, s: AdaptSettings) -> None:
             old = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
             raise InputError(f"cannot read {path}: {exc}") from None
-        # A setting added after the folder was made reads as its default there.
-        diff = [k for k in new if k not in _MAY_CHANGE and old.get(k, _DEFAULTS.get(k)) != new[k]]
+        # A setting added after the folder was made reads as what the folder was made with.
+        diff = [k for k in new if k not in _MAY_CHANGE
+                and old.get(k, _BEFORE_ADDED.get(k, _DEFAULTS.get(k))) != new[k]]
         if diff:
             k = diff[0]
             raise InputError(f"{out} holds an adaptation made with other settings ({k} "
