@@ -127,7 +127,8 @@ def test_held_out_images_never_train(adapted):
     assert all(v[0] in held and v[1] in held for v in val)
     for c in stats["pairs"]:  # every kept pair passes the rules
         if c["split"]:
-            assert c["covisible"] >= pairs.MIN_COVISIBLE and c["rotation_deg"] <= pairs.MAX_ROTATION_DEG
+            cap = pairs.MAX_TRAIN_ROTATION_DEG if c["split"] == "train" else pairs.MAX_ROTATION_DEG
+            assert c["covisible"] >= pairs.MIN_COVISIBLE and c["rotation_deg"] <= cap
             assert c["triangulation_deg"] >= pairs.MIN_TRIANGULATION_DEG
 
 
