@@ -35,13 +35,9 @@ prepare() {  # PLACE -> $R/photos/PLACE and $R/PLACE_K.txt
   mkdir -p "$P.tmp"
   case $1 in
     strecha)
+      p19=$(for g in "$D"/strecha/castle-P19/images/*.jpg; do md5sum < "$g"; done)
       for f in "$D"/strecha/castle-P30/images/*.jpg; do
-        h=$(md5sum < "$f")
-        same=no
-        for g in "$D"/strecha/castle-P19/images/*.jpg; do
-          [ "$(md5sum < "$g")" = "$h" ] && same=yes && break
-        done
-        [ $same = no ] && ln -s "$f" "$P.tmp/$(basename "$f")"
+        echo "$p19" | grep -qxF "$(md5sum < "$f")" || ln -s "$f" "$P.tmp/$(basename "$f")"
       done
       awk '$1 ~ /^castle-P30\// {printf "%s 0 %s\n0 %s %s\n0 0 1\n", $4, $6, $5, $7; exit}' \
         "$D/strecha/cameras.txt" > "$R/strecha_K.txt" ;;

@@ -40,8 +40,8 @@ def registered(summary: dict[str, Any]) -> list[str]:
     return list(summary["models"][0]["registered"]) if summary.get("models") else []
 
 
-def check_photos(photos: str | Path) -> list[str]:
-    """The image names in ``photos``; InputError when it is not a folder or has too few."""
+def check_photos(photos: str | Path) -> None:
+    """InputError when ``photos`` is not a folder or holds too few images."""
     photos = Path(photos)
     if not photos.is_dir():
         raise InputError(f"PHOTOS must be a folder of photos: {photos}")
@@ -49,7 +49,6 @@ def check_photos(photos: str | Path) -> list[str]:
     if len(names) < MIN_REGISTERED:
         raise InputError(f"{photos} has {len(names)} photo(s); adapt needs at least "
                          f"{MIN_REGISTERED} of one place (more is better: 20-30)")
-    return names
 
 
 def reconstruct_photos(photos: str | Path, out: str | Path, *, k_file: str | Path | None,

@@ -9,7 +9,7 @@ import click
 from vsmatch.adapt import AdaptSettings
 from vsmatch.adapt import adapt as run_adapt
 from vsmatch.adapt.finetune import LR_WARMUP
-from vsmatch.adapt.pairs import MAX_TRAIN_ROTATION_DEG
+from vsmatch.adapt.pairs import MAX_ROTATION_DEG, MAX_TRAIN_ROTATION_DEG
 from vsmatch.adapt.run import MINUTES
 from vsmatch.cli.app import main
 from vsmatch.cli.options import max_size_option
@@ -45,7 +45,7 @@ from vsmatch.files import check_output_folder
                    "need 30-50 (docs/adapt.md).")
 @click.option("--max-train-rotation", default=MAX_TRAIN_ROTATION_DEG, show_default=True, type=float,
               help="Largest rotation (degrees) between the two photos of a training pair; "
-                   "validation pairs keep 40, the rule of the project's real pairs.")
+                   f"validation pairs keep {MAX_ROTATION_DEG:g}, the rule of the project's real pairs.")
 @click.option("--lr-warmup", default=LR_WARMUP, show_default=True, type=int,
               help="Steps over which the learning rate ramps up from zero (0: none).")
 @max_size_option
